@@ -11,7 +11,7 @@ Sections (float32, CPU, ``--threads`` torch threads, OpenBLAS pinned to 1 thread
   the weights are a leaf tensor), fused and PyTorch, as a ratio to the forward;
 - ``fk``: forward kinematics of 1024 poses of the 24-joint SMPL tree, ours against smplx's
   ``batch_rigid_transform`` (when smplx is installed);
-- ``implicit``: implicit skinning of a 20-bone tube at about 3k and 30k vertices, bent at every
+- ``implicit``: implicit skinning of a 20-bone tube at about 7k and 30k vertices, bent at every
   joint: field fit time, then LBS, DQS and implicit (from DQS) per frame in one run.
 
 Timing: every variant of one configuration round-robin (``experiments/_bench.py``), warm-up,
@@ -277,7 +277,7 @@ def _implicit_variants(rings: int, segments: int, bones: int) -> tuple[dict, dic
 
 
 def implicit(args: argparse.Namespace) -> list[dict]:
-    sizes = [(21, 16, 20)] if args.quick else [(101, 32, 20), (401, 76, 20)]
+    sizes = [(21, 16, 20)] if args.quick else [(201, 36, 20), (401, 76, 20)]
     rows = []
     for rings, segments, bones in sizes:
         fns, row = _implicit_variants(rings, segments, bones)

@@ -1,4 +1,5 @@
-"""Fused CPU kernels (``skinning.c``), compiled on first use, with the plain PyTorch path beside.
+"""Fused CPU kernels (``skinning.c``, ``implicit.c``), compiled on first use, with the plain PyTorch
+path beside.
 
 The C source ships with the package and is compiled once per machine with the system C compiler
 (``cc``/``gcc``, ``-O3 -march=native -fopenmp``) into the torchskin cache
@@ -41,9 +42,14 @@ __all__ = [
     "dqs_forward",
     "fk_forward",
     "hrbf_forward",
+    "implicit_field",
+    "implicit_project",
+    "smooth_contacts",
 ]
 
-_SOURCE = Path(__file__).with_name("skinning.c")
+_HERE = Path(__file__).parent
+_SOURCES = (_HERE / "skinning.c", _HERE / "implicit.c")
+_HEADERS = (_HERE / "implicit_body.h",)
 _FLAGS = (
     "-O3",
     "-march=native",
@@ -85,7 +91,7 @@ def _cpu_signature() -> str:
 
 
 def _build(compiler: str) -> Path:
-    source = _SOURCE.read_bytes()
+    source = b"\0".join(path.read_bytes() for path in (*_SOURCES, *_HEADERS))
     version = subprocess.run(
         [compiler, "--version"], capture_output=True, text=True, timeout=30
     ).stdout
@@ -100,13 +106,13 @@ def _build(compiler: str) -> Path:
     os.close(fd)
     try:
         result = subprocess.run(
-            [compiler, *_FLAGS, "-o", tmp, str(_SOURCE)],
+            [compiler, *_FLAGS, "-o", tmp, *(str(path) for path in _SOURCES)],
             capture_output=True,
             text=True,
             timeout=120,
         )
         if result.returncode != 0:
-            raise OSError(f"compiling {_SOURCE.name} failed: {result.stderr.strip()[:500]}")
+            raise OSError(f"compiling the kernels failed: {result.stderr.strip()[:500]}")
         os.replace(tmp, target)  # atomic: concurrent builders never see a partial library
     finally:
         Path(tmp).unlink(missing_ok=True)
@@ -148,6 +154,18 @@ def _declare(library: ctypes.CDLL) -> None:
         for kind in kinds:
             getattr(library, f"{kind}_{suffix}").restype = None
         getattr(library, f"dqs_bone_terms_{suffix}").restype = ctypes.c_double
+        getattr(library, f"implicit_field_{suffix}").argtypes = (
+            [i64] * 5 + [ptr] * 6 + [real] * 2 + [ptr] * 3 + [cint]
+        )
+        getattr(library, f"implicit_field_{suffix}").restype = None
+        getattr(library, f"implicit_project_{suffix}").argtypes = (
+            [i64] * 6 + [ptr] * 6 + [real] + [ptr] * 12 + [cint]
+        )
+        getattr(library, f"implicit_project_{suffix}").restype = cint
+        getattr(library, f"smooth_contacts_{suffix}").argtypes = (
+            [i64] * 3 + [ptr] * 6 + [i64] * 2 + [ptr] + [cint]
+        )
+        getattr(library, f"smooth_contacts_{suffix}").restype = cint
 
 
 def _declare_helpers(library: ctypes.CDLL) -> None:
@@ -522,3 +540,169 @@ def hrbf_forward(
         _threads(fields * count * centres * 4),
     )
     return value, grad
+
+
+def _pointer(tensor: torch.Tensor | None) -> int | None:
+    return None if tensor is None else tensor.data_ptr()
+
+
+def implicit_field(
+    points: torch.Tensor, tables: dict, posed: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The composed field (every operator ``max``) at ``points (B, P, 3)``: ``(values (B, P),
+    gradients (B, P, 3))``. ``tables``: the field's static arrays in the points' dtype
+    (:func:`torchskin.implicit.fused.field_tables`), ``posed (B, F, 16)`` the pose's bone data.
+    No autograd."""
+    points = points.contiguous()
+    batch, count = points.shape[:2]
+    value = torch.empty((batch, count), dtype=points.dtype)
+    grad = torch.empty((batch, count, 3), dtype=points.dtype)
+    fields, centres = tables["soa"].shape[0], tables["soa"].shape[2]
+    keep = (points, posed)  # held by name: ctypes gets raw pointers
+    getattr(_library(), f"implicit_field_{_suffix(points.dtype)}")(
+        batch,
+        count,
+        fields,
+        centres,
+        tables["grids"].shape[-1],
+        tables["params"].data_ptr(),
+        posed.data_ptr(),
+        tables["grid_index"].data_ptr(),
+        tables["soa"].data_ptr(),
+        tables["poly"].data_ptr(),
+        tables["grids"].data_ptr(),
+        tables["hrbf_tiny"],
+        tables["tiny"],
+        points.data_ptr(),
+        value.data_ptr(),
+        grad.data_ptr(),
+        _threads(batch * count * fields * 64),
+    )
+    del keep
+    return value, grad
+
+
+def implicit_project(
+    vertices: torch.Tensor,
+    iso: torch.Tensor,
+    tables: dict,
+    posed: torch.Tensor,
+    options: dict,
+    normals: torch.Tensor | None,
+    max_step: torch.Tensor | None,
+    rings,  # noqa: ANN001 - RestNeighbourhood or None
+    rollback: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
+    """The iteration loop of :func:`torchskin.implicit.projection.project_to_iso` for a field of
+    :func:`implicit_field`: ``(vertices (B, V, 3), status (B, V) int8, initial residual (B, V),
+    iterations run)``. ``options`` are the checked projection options; ``rollback`` 0 (never),
+    1 (always), 2 (auto, with ``normals``). No autograd."""
+    dtype = vertices.dtype
+    batch, count = vertices.shape[:2]
+    v = vertices.contiguous().clone()
+    iso = iso.to(dtype).expand(batch, count).contiguous()
+    if normals is not None:
+        normals = normals.to(dtype).contiguous()
+    if max_step is not None:
+        max_step = max_step.to(dtype).expand(batch, count).contiguous()
+    neighbours = ring_weights = relaxable = None
+    width = 0
+    if rings is not None:
+        neighbours = rings.neighbours.long().contiguous()
+        ring_weights = rings.weights.to(dtype).contiguous()
+        relaxable = rings.relaxable.to(torch.uint8).contiguous()
+        width = neighbours.shape[1]
+    numbers = torch.tensor(
+        [
+            options["step"],
+            options["tolerance"],
+            options["cos_contact"],
+            options["relax_exponent"],
+            options["min_gradient"],
+            options["divergence"],
+            torch.finfo(dtype).tiny,
+        ],
+        dtype=torch.float64,
+    )
+    flags = torch.tensor(
+        [options["iterations"], int(bool(options["relax"])), rollback], dtype=torch.int64
+    )
+    status = torch.empty((batch, count), dtype=torch.int8)
+    initial = torch.empty((batch, count), dtype=dtype)
+    done = torch.zeros(batch, dtype=torch.int64)
+    fields, centres = tables["soa"].shape[0], tables["soa"].shape[2]
+    keep = (posed, iso, normals, max_step, neighbours, ring_weights, relaxable, numbers, flags)
+    code = getattr(_library(), f"implicit_project_{_suffix(dtype)}")(
+        batch,
+        count,
+        fields,
+        centres,
+        tables["grids"].shape[-1],
+        width,
+        tables["params"].data_ptr(),
+        posed.data_ptr(),
+        tables["grid_index"].data_ptr(),
+        tables["soa"].data_ptr(),
+        tables["poly"].data_ptr(),
+        tables["grids"].data_ptr(),
+        tables["hrbf_tiny"],
+        v.data_ptr(),
+        iso.data_ptr(),
+        _pointer(normals),
+        _pointer(max_step),
+        _pointer(neighbours),
+        _pointer(ring_weights),
+        _pointer(relaxable),
+        numbers.data_ptr(),
+        flags.data_ptr(),
+        status.data_ptr(),
+        initial.data_ptr(),
+        done.data_ptr(),
+        _threads(count * fields * 64),
+    )
+    del keep
+    if code != 0:
+        raise MemoryError("implicit_project: out of memory for the work buffers")
+    return v, status, initial, int(done.max()) if batch else 0
+
+
+def smooth_contacts(
+    vertices: torch.Tensor,
+    contact: torch.Tensor,
+    rings,  # noqa: ANN001 - RestNeighbourhood
+    diffusion: int,
+    passes: int,
+    frozen: torch.Tensor | None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`torchskin.implicit.mesh_ops.smooth_contacts` on ``(B, V, 3)`` vertices:
+    ``(smoothed (B, V, 3), band (B, V))``. No autograd."""
+    dtype = vertices.dtype
+    batch, count = vertices.shape[:2]
+    v = vertices.contiguous().clone()
+    contact = contact.to(dtype).expand(batch, count).contiguous()
+    neighbours = rings.neighbours.long().contiguous()
+    valence = rings.valence.long().contiguous()
+    relaxable = rings.relaxable.to(torch.uint8).contiguous()
+    if frozen is not None:
+        frozen = frozen.expand(batch, count).to(torch.uint8).contiguous()
+    band = torch.empty((batch, count), dtype=dtype)
+    keep = (contact, neighbours, valence, relaxable, frozen)
+    code = getattr(_library(), f"smooth_contacts_{_suffix(dtype)}")(
+        batch,
+        count,
+        neighbours.shape[1],
+        v.data_ptr(),
+        contact.data_ptr(),
+        neighbours.data_ptr(),
+        valence.data_ptr(),
+        relaxable.data_ptr(),
+        _pointer(frozen),
+        diffusion,
+        passes,
+        band.data_ptr(),
+        _threads(count * neighbours.shape[1] * 4),
+    )
+    del keep
+    if code != 0:
+        raise MemoryError("smooth_contacts: out of memory for the work buffers")
+    return v, band

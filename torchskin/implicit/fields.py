@@ -55,6 +55,7 @@ import torch
 from .._utils import check_float, check_shape
 from ..errors import ShapeError, ValueCheckError
 from .compose import OPERATORS, compose_tree, operator_code
+from .fused import fused_field
 from .hrbf import HRBF, fit_hrbf, hrbf_evaluate
 from .parts import character_skeleton, segment_parts
 
@@ -483,6 +484,10 @@ class SkinningField(torch.nn.Module):
             ``(values (B, P), gradients (B, P, 3))``: values in ``[0, 1]`` (0.5 on the surface,
             larger inside), gradients of the value with respect to the points. Differentiable.
         """
+        self._check(points, transforms)
+        fused = fused_field(self, points, transforms)  # the C path, for inference on CPU
+        if fused is not None:
+            return fused(points)
         values, grads = self.bone_fields(points, transforms)
         return compose_tree(values, grads, self.pairs, self.codes, self.thetas)
 

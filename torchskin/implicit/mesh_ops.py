@@ -39,6 +39,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from .. import _kernels
 from .._utils import check_shape
 from ..errors import ShapeError
 
@@ -306,6 +307,8 @@ def smooth_contacts(
     Returns:
         ``(smoothed (..., V, 3), band (..., V))``, the band being the diffused indicator.
     """
+    if vertices.dim() == 3 and _kernels.inference_available(vertices, contact, rings.weights):
+        return _kernels.smooth_contacts(vertices, contact, rings, diffusion, passes, frozen)
     band = diffuse(contact.to(vertices.dtype), rings, diffusion)
     amount = torch.where(rings.relaxable, band, torch.zeros_like(band))
     if frozen is not None:

@@ -32,6 +32,7 @@ import torch
 from .._utils import check_shape
 from ..errors import TorchskinError, ValueCheckError
 from ..functional.weights import check_weights, dense_to_sparse
+from .fused import fused_field
 from .mesh_ops import RestNeighbourhood, rest_neighbourhood, vertex_normals, weld_vertices
 from .projection import ProjectionResult, carry_vertices, project_to_iso
 
@@ -193,11 +194,13 @@ def implicit_skinning(
     def evaluate(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return field.evaluate(points, transforms)
 
+    # The fused C path runs the whole loop in one call where it is exact (CPU inference, max).
+    fused = fused_field(field, base_vertices, transforms)
     base = base_vertices[:, rig.first.to(device)]
     begin = base if start is None else start
     options.setdefault("max_step", rig.max_step.to(device=device, dtype=dtype))
     result = project_to_iso(
-        evaluate,
+        evaluate if fused is None else fused,
         begin,
         rig.iso.to(device=device, dtype=dtype),
         rig.rings,

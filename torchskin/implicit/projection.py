@@ -193,6 +193,89 @@ def _full_field(field: FieldFunction, vertices: torch.Tensor) -> tuple[torch.Ten
     return f.to(vertices.dtype), g.to(vertices.dtype)
 
 
+def _loop(
+    field: FieldFunction,
+    v: torch.Tensor,
+    iso: torch.Tensor,
+    opts: dict,
+    rings_t: RestNeighbourhood | None,
+    normals: torch.Tensor | None,
+    max_step: torch.Tensor | float | None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
+    """The iteration loop of :func:`project_to_iso` (PyTorch): ``(v, status, initial residual,
+    iterations run)``; ``v`` the finite start, ``iso (B, V)``, ``max_step`` expanded."""
+    dtype, device = v.dtype, v.device
+    tiny = torch.finfo(dtype).tiny
+    status = torch.full(v.shape[:2], MAX_ITERATIONS, dtype=torch.int8, device=device)
+    active = torch.ones(v.shape[:2], dtype=torch.bool, device=device)
+    previous_direction = torch.zeros_like(v)
+    previous_v = v
+    cos_contact = math.cos(math.radians(opts["contact_angle"]))
+    initial_residual = None
+    done = 0
+    for iteration in range(opts["iterations"] + 1):
+        f, g, _ = _evaluate_active(field, v, active)
+        residual = iso - f
+        absolute = residual.abs()
+        gradient_sq = (g * g).sum(-1)
+        if initial_residual is None:
+            initial_residual = absolute.clone()
+        finite = torch.isfinite(f) & torch.isfinite(g).all(-1) & torch.isfinite(v).all(-1)
+        diverged = active & (
+            ~finite | (absolute > opts["divergence"] * initial_residual + opts["tolerance"])
+        )
+        converged = active & ~diverged & (absolute < opts["tolerance"])
+        outside = active & ~diverged & ~converged & (gradient_sq < opts["min_gradient"])
+        direction = g * torch.rsqrt(gradient_sq.clamp_min(tiny)).unsqueeze(-1)
+        contact = (
+            active
+            & ~diverged
+            & ~converged
+            & ~outside
+            & (iteration > 0)
+            & ((direction * previous_direction).sum(-1) < cos_contact)
+        )
+        status = torch.where(converged, torch.full_like(status, CONVERGED), status)
+        status = torch.where(contact, torch.full_like(status, CONTACT), status)
+        status = torch.where(outside, torch.full_like(status, OUTSIDE), status)
+        status = torch.where(diverged, torch.full_like(status, DIVERGED), status)
+        rollback = opts["contact_rollback"]
+        if rollback is True:
+            # A contact is detected after the step that crossed the crease: undo that step.
+            v = torch.where(contact.unsqueeze(-1), previous_v, v)
+        elif rollback == "auto" and normals is not None:
+            # Undo the crossing step only when it left the side whose gradient agrees with
+            # the vertex's own (base) normal: the gradient points inward, so -g ~ n there.
+            before = -(previous_direction * normals).sum(-1)
+            after = -(direction * normals).sum(-1)
+            undo = contact & (after < before)
+            v = torch.where(undo.unsqueeze(-1), previous_v, v)
+        active = active & ~(converged | contact | outside | diverged)
+        if iteration == opts["iterations"] or not bool(active.any()):
+            break
+        done = iteration + 1
+        # a. damped Newton step along the gradient, clamped in length
+        scale = opts["step"] * residual / gradient_sq.clamp_min(tiny)
+        step = scale.unsqueeze(-1) * g
+        if max_step is not None:
+            length = step.norm(dim=-1)
+            limit = torch.as_tensor(max_step, dtype=dtype, device=device)
+            shrink = torch.where(
+                length > limit, limit / length.clamp_min(tiny), torch.ones_like(length)
+            )
+            step = step * shrink.unsqueeze(-1)
+        moved = v + torch.where(active.unsqueeze(-1), step, torch.zeros_like(step))
+        # c. tangential relaxation of the moving vertices (Jacobi, from the stepped mesh)
+        if rings_t is not None and opts["relax"]:
+            mu = 1 - (1 - absolute).clamp(0, 1) ** opts["relax_exponent"]
+            mu = torch.where(active, mu.clamp(0, 1), torch.zeros_like(mu))
+            moved = relax_tangential(moved, direction, mu, rings_t)
+        previous_v = v
+        v = torch.where(active.unsqueeze(-1), moved, v)
+        previous_direction = torch.where(active.unsqueeze(-1), direction, previous_direction)
+    return v, status, initial_residual, done
+
+
 def project_to_iso(
     field: FieldFunction,
     vertices: torch.Tensor,
@@ -206,7 +289,9 @@ def project_to_iso(
 
     Args:
         field: ``points (B, P, 3) -> (values (B, P), gradients (B, P, 3))`` of the posed,
-            composed field (values in [0, 1], larger inside); see :data:`FieldFunction`.
+            composed field (values in [0, 1], larger inside); see :data:`FieldFunction`. A
+            field with a ``loop`` method (:class:`~torchskin.implicit.fused.FusedField`) runs
+            the iteration loop itself, in one fused call.
         vertices: ``(B, V, 3)`` start positions (LBS/DQS, or carried, see :func:`carry_vertices`).
         iso: ``(V,)`` or ``(B, V)`` rest iso-values.
         rings: the rest one-rings and relaxation weights; None skips relaxation and smoothing.
@@ -249,81 +334,20 @@ def project_to_iso(
         check_shape("normals", normals, ("B", "V", 3), sizes)
         normals = normals.to(vertices.dtype)
     dtype, device = vertices.dtype, vertices.device
-    tiny = torch.finfo(dtype).tiny
+    max_step = opts["max_step"]
+    if isinstance(max_step, torch.Tensor):
+        max_step = max_step.to(device=device, dtype=dtype).expand(vertices.shape[:2])
+    rings_t = None if rings is None else rings.to(device=device, dtype=dtype)
     with torch.no_grad():
         iso = iso.to(dtype).expand(vertices.shape[:2])
         v = torch.where(torch.isfinite(vertices), vertices, fallback).clone()
-        status = torch.full(vertices.shape[:2], MAX_ITERATIONS, dtype=torch.int8, device=device)
-        active = torch.ones(vertices.shape[:2], dtype=torch.bool, device=device)
-        previous_direction = torch.zeros_like(v)
-        previous_v = v
-        cos_contact = math.cos(math.radians(opts["contact_angle"]))
-        max_step = opts["max_step"]
-        if isinstance(max_step, torch.Tensor):
-            max_step = max_step.to(device=device, dtype=dtype).expand(vertices.shape[:2])
-        rings_t = None if rings is None else rings.to(device=device, dtype=dtype)
-        initial_residual = None
-        done = 0
-        for iteration in range(opts["iterations"] + 1):
-            f, g, _ = _evaluate_active(field, v, active)
-            residual = iso - f
-            absolute = residual.abs()
-            gradient_sq = (g * g).sum(-1)
-            if initial_residual is None:
-                initial_residual = absolute.clone()
-            finite = torch.isfinite(f) & torch.isfinite(g).all(-1) & torch.isfinite(v).all(-1)
-            diverged = active & (
-                ~finite | (absolute > opts["divergence"] * initial_residual + opts["tolerance"])
+        loop = getattr(field, "loop", None)  # a fused loop (torchskin.implicit.fused)
+        if loop is not None:
+            v, status, initial_residual, done = loop(v, iso, opts, rings_t, normals, max_step)
+        else:
+            v, status, initial_residual, done = _loop(
+                field, v, iso, opts, rings_t, normals, max_step
             )
-            converged = active & ~diverged & (absolute < opts["tolerance"])
-            outside = active & ~diverged & ~converged & (gradient_sq < opts["min_gradient"])
-            direction = g * torch.rsqrt(gradient_sq.clamp_min(tiny)).unsqueeze(-1)
-            contact = (
-                active
-                & ~diverged
-                & ~converged
-                & ~outside
-                & (iteration > 0)
-                & ((direction * previous_direction).sum(-1) < cos_contact)
-            )
-            status = torch.where(converged, torch.full_like(status, CONVERGED), status)
-            status = torch.where(contact, torch.full_like(status, CONTACT), status)
-            status = torch.where(outside, torch.full_like(status, OUTSIDE), status)
-            status = torch.where(diverged, torch.full_like(status, DIVERGED), status)
-            rollback = opts["contact_rollback"]
-            if rollback is True:
-                # A contact is detected after the step that crossed the crease: undo that step.
-                v = torch.where(contact.unsqueeze(-1), previous_v, v)
-            elif rollback == "auto" and normals is not None:
-                # Undo the crossing step only when it left the side whose gradient agrees with
-                # the vertex's own (base) normal: the gradient points inward, so -g ~ n there.
-                before = -(previous_direction * normals).sum(-1)
-                after = -(direction * normals).sum(-1)
-                undo = contact & (after < before)
-                v = torch.where(undo.unsqueeze(-1), previous_v, v)
-            active = active & ~(converged | contact | outside | diverged)
-            if iteration == opts["iterations"] or not bool(active.any()):
-                break
-            done = iteration + 1
-            # a. damped Newton step along the gradient, clamped in length
-            scale = opts["step"] * residual / gradient_sq.clamp_min(tiny)
-            step = scale.unsqueeze(-1) * g
-            if max_step is not None:
-                length = step.norm(dim=-1)
-                limit = torch.as_tensor(max_step, dtype=dtype, device=device)
-                shrink = torch.where(
-                    length > limit, limit / length.clamp_min(tiny), torch.ones_like(length)
-                )
-                step = step * shrink.unsqueeze(-1)
-            moved = v + torch.where(active.unsqueeze(-1), step, torch.zeros_like(step))
-            # c. tangential relaxation of the moving vertices (Jacobi, from the stepped mesh)
-            if rings_t is not None and opts["relax"]:
-                mu = 1 - (1 - absolute).clamp(0, 1) ** opts["relax_exponent"]
-                mu = torch.where(active, mu.clamp(0, 1), torch.zeros_like(mu))
-                moved = relax_tangential(moved, direction, mu, rings_t)
-            previous_v = v
-            v = torch.where(active.unsqueeze(-1), moved, v)
-            previous_direction = torch.where(active.unsqueeze(-1), direction, previous_direction)
         flagged = status >= OUTSIDE
         v = torch.where(flagged.unsqueeze(-1), fallback, v)
         band = torch.zeros(vertices.shape[:2], dtype=dtype, device=device)

@@ -1,0 +1,207 @@
+"""The fused implicit-skinning kernels (torchskin.implicit.fused) against the PyTorch path."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from torchskin import _kernels
+from torchskin.functional.lbs import linear_blend_skinning
+from torchskin.implicit.compose import compose_tree
+from torchskin.implicit.fields import fit_skinning_field
+from torchskin.implicit.fused import FusedField, fused_field
+from torchskin.implicit.mesh_ops import smooth_contacts
+from torchskin.implicit.methods import implicit_rig, implicit_skinning
+from torchskin.implicit.projection import OUTSIDE, project_to_iso
+
+pytestmark = pytest.mark.skipif(
+    _kernels._library() is None, reason=f"fused kernels unavailable: {_kernels._STATE['error']}"
+)
+
+BONES = 4
+
+
+def _tube(rings: int = 41, segments: int = 16) -> tuple[torch.Tensor, ...]:
+    """A closed-ended tube along x in [0, BONES], radius 0.3, one bone per unit, soft weights."""
+    x = torch.linspace(0.0, float(BONES), rings, dtype=torch.float64)
+    angle = 2 * math.pi * torch.arange(segments, dtype=torch.float64) / segments
+    xs, ang = torch.meshgrid(x, angle, indexing="ij")
+    side = torch.stack([xs, 0.3 * torch.cos(ang), 0.3 * torch.sin(ang)], -1).reshape(-1, 3)
+    caps = torch.tensor([[0.0, 0, 0], [float(BONES), 0, 0]], dtype=torch.float64)
+    verts = torch.cat([side, caps])
+    i = torch.arange(rings - 1)[:, None]
+    j = torch.arange(segments)[None, :]
+    a, b = i * segments + j, i * segments + (j + 1) % segments
+    faces = torch.stack([torch.stack([a, b + segments, a + segments], -1),
+                         torch.stack([a, b, b + segments], -1)], 2).reshape(-1, 3)  # fmt: skip
+    start, end = rings * segments, rings * segments + 1
+    ring0 = torch.arange(segments)
+    last = (rings - 1) * segments + ring0
+    cap0 = torch.stack([torch.full_like(ring0, start), (ring0 + 1) % segments, ring0], -1)
+    cap1 = torch.stack([torch.full_like(ring0, end), last, last.roll(-1)], -1)
+    faces = torch.cat([faces, cap0, cap1])
+    centres = torch.arange(BONES, dtype=torch.float64) + 0.5
+    logits = -((verts[:, :1] - centres) ** 2) / 0.08
+    weights = torch.softmax(logits, dim=1)
+    top = weights.topk(2, dim=1)
+    w = top.values / top.values.sum(1, keepdim=True)
+    parents = torch.arange(BONES) - 1
+    joints = torch.stack([torch.arange(BONES, dtype=torch.float64),
+                          torch.zeros(BONES, dtype=torch.float64),
+                          torch.zeros(BONES, dtype=torch.float64)], 1)  # fmt: skip
+    return verts, faces, w, top.indices, parents, joints
+
+
+def _bend(angles: list[list[float]], dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """``(B, BONES, 4, 4)``: joint j (at x = j) turned about z by angles[b][j - 1], chained."""
+    out = torch.eye(4, dtype=torch.float64).repeat(len(angles), BONES, 1, 1)
+    for b, row in enumerate(angles):
+        world = torch.eye(4, dtype=torch.float64)
+        for j in range(1, BONES):
+            c, s = math.cos(row[j - 1]), math.sin(row[j - 1])
+            local = torch.eye(4, dtype=torch.float64)
+            local[:2, :2] = torch.tensor([[c, -s], [s, c]], dtype=torch.float64)
+            pivot = torch.tensor([float(j), 0, 0], dtype=torch.float64)
+            local[:3, 3] = pivot - local[:3, :3] @ pivot
+            world = world @ local
+            out[b, j] = world
+    return out.to(dtype)
+
+
+@pytest.fixture(scope="module")
+def rig():  # noqa: ANN201
+    verts, faces, weights, indices, parents, joints = _tube()
+    return implicit_rig(verts, faces, weights, indices, parents, joints, seed=0), weights, indices
+
+
+POSES = [[0.6, -0.5, 0.9], [1.2, 0.8, -1.0]]
+
+
+def _both(rig, dtype=torch.float64, **options):  # noqa: ANN001, ANN003, ANN202
+    rig_, weights, indices = rig
+    transforms = _bend(POSES, dtype)
+    base = linear_blend_skinning(rig_.rest.to(dtype), weights.to(dtype), transforms, indices)
+    fused = implicit_skinning(rig_, base, transforms, **options)
+    with _kernels.use_kernels(False):
+        plain = implicit_skinning(rig_, base, transforms, **options)
+    return fused, plain
+
+
+def test_fused_path_is_taken_for_inference_on_cpu(rig) -> None:  # noqa: ANN001
+    field = rig[0].field
+    points = torch.zeros(1, 3, 3, dtype=torch.float64)
+    transforms = _bend(POSES[:1])
+    assert isinstance(fused_field(field, points, transforms), FusedField)
+    with _kernels.use_kernels(False):
+        assert fused_field(field, points, transforms) is None
+    assert fused_field(field, points.requires_grad_(), transforms) is None  # autograd: PyTorch
+    assert fused_field(field, points.float(), transforms) is None  # mixed dtypes: PyTorch
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {},
+        {"contact_rollback": True},
+        {"contact_rollback": False},
+        {"relax": False},
+        {"max_step": None, "smoothing": 0},
+        {"max_step": 0.05, "iterations": 3},
+        {"iterations": 0},
+    ],
+)
+def test_fused_projection_equals_pytorch_in_float64(rig, options) -> None:  # noqa: ANN001
+    (v1, r1), (v2, r2) = _both(rig, **options)
+    assert torch.equal(r1.status, r2.status)
+    assert r1.iterations == r2.iterations
+    torch.testing.assert_close(v1, v2, rtol=0, atol=1e-11)
+    torch.testing.assert_close(r1.residual, r2.residual, rtol=0, atol=1e-11)
+    torch.testing.assert_close(r1.initial_residual, r2.initial_residual, rtol=0, atol=1e-12)
+    torch.testing.assert_close(r1.band, r2.band, rtol=0, atol=1e-12)
+
+
+def test_fused_projection_float32_is_float32_round_off(rig) -> None:  # noqa: ANN001
+    (v1, r1), (v2, r2) = _both(rig, torch.float32)
+    assert (r1.status == r2.status).float().mean() > 0.99
+    assert float((v1 - v2).norm(dim=-1).max()) < 1e-4 * BONES  # iterated float32 round-off
+    (v64, _), _ = _both(rig)
+    assert float((v1.double() - v64).norm(dim=-1).median()) < 1e-5
+
+
+def test_fused_field_equals_composition_everywhere(rig) -> None:  # noqa: ANN001
+    field = rig[0].field
+    transforms = _bend(POSES)
+    g = torch.Generator().manual_seed(0)
+    points = torch.rand(2, 500, 3, generator=g, dtype=torch.float64)
+    points = points * torch.tensor([BONES + 2.0, 3.0, 3.0], dtype=torch.float64) - 1.0
+    values, grads = fused_field(field, points, transforms)(points)
+    with _kernels.use_kernels(False):
+        per_bone = field.bone_fields(points, transforms)
+        ref_v, ref_g = compose_tree(*per_bone, field.pairs, field.codes, field.thetas)
+    assert bool((values == 0).any()) and bool((values > 0.5).any())  # outside and inside
+    torch.testing.assert_close(values, ref_v, rtol=0, atol=1e-12)
+    torch.testing.assert_close(grads, ref_g, rtol=0, atol=1e-10)
+    torch.testing.assert_close(field.evaluate(points, transforms)[0], ref_v, rtol=0, atol=1e-12)
+
+
+def test_fused_field_with_grids_equals_the_grid_lookup() -> None:
+    verts, faces, weights, indices, parents, joints = _tube(21, 12)
+    field = fit_skinning_field(verts, faces, weights, indices, parents, joints, seed=0)
+    field.build_grids(16, fields=[0, 2])  # a mix of grids and exact HRBFs
+    transforms = _bend(POSES)
+    points = verts[None].expand(2, -1, -1) * 1.02  # on and near the surface
+    fused = fused_field(field, points, transforms)(points)
+    with _kernels.use_kernels(False):
+        reference = field.evaluate(points, transforms)
+    torch.testing.assert_close(fused[0], reference[0], rtol=0, atol=1e-12)
+    torch.testing.assert_close(fused[1], reference[1], rtol=0, atol=1e-10)
+    field.build_grids(8)  # the cached tables follow a rebuild
+    with _kernels.use_kernels(False):
+        reference = field.evaluate(points, transforms)
+    torch.testing.assert_close(
+        field.evaluate(points, transforms)[0], reference[0], atol=1e-12, rtol=0
+    )
+
+
+def test_non_max_operators_take_the_pytorch_path() -> None:
+    verts, faces, weights, indices, parents, joints = _tube(21, 12)
+    field = fit_skinning_field(verts, faces, weights, indices, parents, joints, operator="bulge")
+    points = verts[None]
+    assert fused_field(field, points, _bend(POSES[:1])) is None
+
+
+def test_nan_and_far_points_match_pytorch_and_never_give_nan(rig) -> None:  # noqa: ANN001
+    field = rig[0].field
+    transforms = _bend(POSES[:1])
+    points = torch.tensor([[[math.nan, 0.0, 0.0], [0.5, 0.3, 0.0], [50.0, 0.0, 0.0]]],
+                          dtype=torch.float64)  # fmt: skip
+    values, _ = fused_field(field, points, transforms)(points)
+    assert math.isnan(values[0, 0]) and values[0, 1] > 0 and values[0, 2] == 0
+    iso = torch.full((3,), 0.5, dtype=torch.float64)
+    fallback = torch.zeros_like(points)
+    fused = fused_field(field, points, transforms)
+    result = project_to_iso(fused, points, iso, fallback=fallback)
+    assert int(result.status[0, 2]) == OUTSIDE  # the NaN vertex starts from its fallback
+    assert torch.isfinite(result.vertices).all()
+    with _kernels.use_kernels(False):
+        plain = project_to_iso(
+            lambda p: field.evaluate(p, transforms), points, iso, fallback=fallback
+        )
+    assert torch.equal(result.status, plain.status)
+
+
+def test_fused_smoothing_equals_pytorch(rig) -> None:  # noqa: ANN001
+    rings = rig[0].rings
+    g = torch.Generator().manual_seed(1)
+    count = rings.neighbours.shape[0]
+    vertices = torch.randn(2, count, 3, generator=g, dtype=torch.float64)
+    contact = (torch.rand(2, count, generator=g) < 0.05).double()
+    frozen = torch.rand(2, count, generator=g) < 0.1
+    fused = smooth_contacts(vertices, contact, rings, 3, 2, frozen)
+    with _kernels.use_kernels(False):
+        plain = smooth_contacts(vertices, contact, rings, 3, 2, frozen)
+    torch.testing.assert_close(fused[0], plain[0], rtol=0, atol=1e-13)
+    torch.testing.assert_close(fused[1], plain[1], rtol=0, atol=1e-14)
+    assert not torch.equal(fused[0], vertices)

@@ -1,0 +1,373 @@
+/* Body of implicit.c, included once per REAL (float, double) with SQRT, POW and SFX defined.
+ * Every formula mirrors its PyTorch counterpart named in the comment. */
+
+typedef struct {
+    int64_t F, N, n;            /* fields, centres per field, grid points per axis */
+    const REAL *params;         /* (F, FIELD_PARAMS) */
+    const REAL *posed;          /* (B, F, POSED_PARAMS) */
+    const int64_t *grid_index;  /* (F,) grid of each field, -1 for the exact HRBF */
+    const REAL *soa;            /* (F, 7, N) cx, cy, cz, alpha, bx, by, bz */
+    const REAL *poly;           /* (F, 4) */
+    const REAL *grids;          /* (G, 4, n, n, n) [h, dh/dq] */
+    REAL hrbf_tiny;             /* floor of r^2 in the HRBF (hrbf.py) */
+    REAL tiny;                  /* finfo(dtype).tiny (fields.py, projection.py) */
+} SFX(Field);
+
+/* hrbf.py, _evaluate_chunk_direct: value and unit-coordinate gradient of field k at q. N is a
+ * multiple of CENTRE_BLOCK (padding centres have zero coefficients and add exactly 0), so the
+ * loop runs in full SIMD blocks with per-lane partial sums. */
+#define CENTRE_BLOCK 16
+static inline REAL SFX(hrbf_point)(const SFX(Field) *fd, int64_t k, const REAL q[3], REAL g[3])
+{
+    const int64_t N = fd->N;
+    const REAL *s = fd->soa + k * 7 * N, *pl = fd->poly + 4 * k;
+    const REAL *cx = s, *cy = s + N, *cz = s + 2 * N, *al = s + 3 * N;
+    const REAL *bx = s + 4 * N, *by = s + 5 * N, *bz = s + 6 * N;
+    const REAL x = q[0], y = q[1], z = q[2], tiny = fd->hrbf_tiny;
+    REAL h[CENTRE_BLOCK] = {0}, gx[CENTRE_BLOCK] = {0}, gy[CENTRE_BLOCK] = {0};
+    REAL gz[CENTRE_BLOCK] = {0};
+    for (int64_t j0 = 0; j0 < N; j0 += CENTRE_BLOCK) {
+#pragma omp simd
+        for (int l = 0; l < CENTRE_BLOCK; ++l) {
+            int64_t j = j0 + l;
+            REAL dx = x - cx[j], dy = y - cy[j], dz = z - cz[j];
+            REAL r2 = dx * dx + dy * dy + dz * dz;
+            r2 = r2 > tiny ? r2 : tiny;
+            REAL r = SQRT(r2);
+            REAL bd = bx[j] * dx + by[j] * dy + bz[j] * dz;
+            h[l] += r * (r2 * al[j] + 3 * bd);
+            REAL w = 3 * (r * al[j] + bd / r), r3 = 3 * r;
+            gx[l] += w * dx + r3 * bx[j];
+            gy[l] += w * dy + r3 * by[j];
+            gz[l] += w * dz + r3 * bz[j];
+        }
+    }
+    REAL th = 0, tx = 0, ty = 0, tz = 0;
+    for (int l = 0; l < CENTRE_BLOCK; ++l) { th += h[l]; tx += gx[l]; ty += gy[l]; tz += gz[l]; }
+    g[0] = tx + pl[1]; g[1] = ty + pl[2]; g[2] = tz + pl[3];
+    return th + pl[0] + pl[1] * x + pl[2] * y + pl[3] * z;
+}
+
+/* fields.py, SkinningField._grid_pairs: trilinear [h, grad h] on field k's grid. */
+static inline REAL SFX(grid_point)(const SFX(Field) *fd, int64_t k, const REAL q[3], REAL g[3])
+{
+    const int64_t n = fd->n;
+    const REAL *p = fd->params + k * FIELD_PARAMS;
+    const REAL *table = fd->grids + fd->grid_index[k] * 4 * n * n * n;
+    int64_t cell[3];
+    REAL frac[3];
+    for (int c = 0; c < 3; ++c) {
+        REAL u = (q[c] - p[13 + c]) / (p[16 + c] - p[13 + c]);
+        u = (u < 0 ? 0 : (u > 1 ? 1 : u)) * (REAL)(n - 1);
+        int64_t i = (int64_t)floor((double)u);
+        i = i < 0 ? 0 : (i > n - 2 ? n - 2 : i);
+        cell[c] = i;
+        frac[c] = u - (REAL)i;
+    }
+    REAL out[4] = {0, 0, 0, 0};
+    for (int corner = 0; corner < 8; ++corner) {
+        int o0 = (corner >> 2) & 1, o1 = (corner >> 1) & 1, o2 = corner & 1;
+        REAL w = (o0 ? frac[0] : 1 - frac[0]) * (o1 ? frac[1] : 1 - frac[1]);
+        w = w * (o2 ? frac[2] : 1 - frac[2]);
+        int64_t flat = ((cell[0] + o0) * n + (cell[1] + o1)) * n + (cell[2] + o2);
+        for (int c = 0; c < 4; ++c) out[c] = out[c] + w * table[c * n * n * n + flat];
+    }
+    g[0] = out[1]; g[1] = out[2]; g[2] = out[3];
+    return out[0];
+}
+
+/* One (point, field) pair inside the field's support capsule, before its HRBF is evaluated. */
+typedef struct {
+    int64_t k;
+    REAL dist, wv, wd, y[3], unit[3];
+} SFX(Candidate);
+
+/* fields.py (_pair_fields, compact_map): value and gradient of the candidate's field. */
+static inline REAL SFX(pair_value)(const SFX(Field) *fd, int64_t b, const SFX(Candidate) *c,
+                                   REAL g[3])
+{
+    const REAL *P = fd->posed + (b * fd->F + c->k) * POSED_PARAMS;
+    const REAL *p = fd->params + c->k * FIELD_PARAMS;
+    REAL scale = p[12], q[3], gu[3];
+    for (int r = 0; r < 3; ++r) q[r] = (c->y[r] - p[9 + r]) / scale;
+    REAL hu = fd->grid_index[c->k] >= 0 ? SFX(grid_point)(fd, c->k, q, gu)
+                                         : SFX(hrbf_point)(fd, c->k, q, gu);
+    REAL xr = hu * scale / p[6];
+    xr = xr < -1 ? -1 : (xr > 1 ? 1 : xr);
+    REAL x2 = xr * xr;
+    REAL tv = xr * (x2 * (-(REAL)(3.0 / 16.0) * x2 + (REAL)(5.0 / 8.0)) - (REAL)(15.0 / 16.0))
+              + (REAL)0.5;
+    REAL td = -(REAL)(15.0 / 16.0) * (1 - x2) * (1 - x2) / p[6];
+    REAL a = td * c->wv, e = tv * c->wd, gr[3];
+    for (int r = 0; r < 3; ++r) gr[r] = a * gu[r] + e * c->unit[r];
+    for (int r = 0; r < 3; ++r)                     /* A^-T grad in the rest frame */
+        g[r] = P[r] * gr[0] + P[3 + r] * gr[1] + P[6 + r] * gr[2];
+    return tv * c->wv;
+}
+
+/* Candidates kept per point for the nearest-first order; beyond, fields are taken in order. */
+#define MAX_CANDIDATES 32
+
+/* fields.py (_pair_fields, _window, _segment_distance) and compose.py (every code max): the
+ * composed value at posed point x of pose b, its gradient in g. A field's value is at most its
+ * window value, which falls with the distance to the bone, so candidates are visited nearest
+ * first and the rest skipped once their window is below the best value; ties go to the lower
+ * field index, as torch's argmax. A NaN distance makes the value NaN (argmax picks a NaN). */
+static REAL SFX(field_point)(const SFX(Field) *fd, int64_t b, const REAL x[3], REAL g[3])
+{
+    SFX(Candidate) list[MAX_CANDIDATES];
+    int count = 0, overflow = 0, nan_seen = 0;
+    REAL best = 0, gk[3];
+    int64_t best_k = -1;
+    g[0] = g[1] = g[2] = 0;
+    for (int64_t k = 0; k < fd->F; ++k) {
+        const REAL *P = fd->posed + (b * fd->F + k) * POSED_PARAMS;
+        const REAL *p = fd->params + k * FIELD_PARAMS;
+        REAL mx = x[0] - P[12], my = x[1] - P[13], mz = x[2] - P[14];
+        if (!(mx * mx + my * my + mz * mz < P[15])) {  /* outside the bounding sphere */
+            if (mx != mx || my != my || mz != mz) nan_seen = 1;
+            continue;
+        }
+        SFX(Candidate) c;
+        c.k = k;
+        for (int r = 0; r < 3; ++r)
+            c.y[r] = P[3 * r] * x[0] + P[3 * r + 1] * x[1] + P[3 * r + 2] * x[2] - P[9 + r];
+        REAL axis[3] = {p[3] - p[0], p[4] - p[1], p[5] - p[2]};
+        REAL rel = (c.y[0] - p[0]) * axis[0] + (c.y[1] - p[1]) * axis[1]
+                   + (c.y[2] - p[2]) * axis[2];
+        REAL t = rel / (axis[0] * axis[0] + axis[1] * axis[1] + axis[2] * axis[2]);
+        t = t < 0 ? 0 : (t > 1 ? 1 : t);
+        REAL diff[3];
+        for (int r = 0; r < 3; ++r) diff[r] = c.y[r] - (p[r] + t * axis[r]);
+        c.dist = SQRT(diff[0] * diff[0] + diff[1] * diff[1] + diff[2] * diff[2]);
+        if (!(c.dist < p[8])) continue;             /* outside the support capsule */
+        REAL clamped = c.dist > fd->tiny ? c.dist : fd->tiny;
+        for (int r = 0; r < 3; ++r) c.unit[r] = diff[r] / clamped;
+        REAL span = p[8] - p[7];
+        REAL u = (c.dist - p[7]) / span;
+        u = u < 0 ? 0 : (u > 1 ? 1 : u);
+        c.wv = 1 - u * u * u * (u * (6 * u - 15) + 10);
+        c.wd = -30 * u * u * (1 - u) * (1 - u) / span;
+        if (count < MAX_CANDIDATES) {
+            int at = count++;                        /* insertion by window value, stable */
+            while (at > 0 && list[at - 1].wv < c.wv) { list[at] = list[at - 1]; --at; }
+            list[at] = c;
+            continue;
+        }
+        overflow = 1;                                /* no order: evaluate it now */
+        REAL value = SFX(pair_value)(fd, b, &c, gk);
+        if (value != value) nan_seen = 1;
+        else if (value > best || (value == best && best_k >= 0 && k < best_k)) {
+            best = value; best_k = k; g[0] = gk[0]; g[1] = gk[1]; g[2] = gk[2];
+        }
+    }
+    for (int i = 0; i < count; ++i) {
+        if (!overflow && list[i].wv < best) break;   /* value <= window < best from here on */
+        REAL value = SFX(pair_value)(fd, b, &list[i], gk);
+        if (value != value) { nan_seen = 1; continue; }
+        if (value > best || (value == best && best_k >= 0 && list[i].k < best_k)) {
+            best = value; best_k = list[i].k; g[0] = gk[0]; g[1] = gk[1]; g[2] = gk[2];
+        }
+    }
+    return nan_seen ? (REAL)NAN : best;
+}
+
+/* The composed field at points (B, P, 3): value (B, P), grad (B, P, 3). */
+void SFX(implicit_field)(int64_t B, int64_t P, int64_t F, int64_t N, int64_t n,
+                         const REAL *params, const REAL *posed, const int64_t *grid_index,
+                         const REAL *soa, const REAL *poly, const REAL *grids, REAL hrbf_tiny,
+                         REAL tiny, const REAL *points, REAL *value, REAL *grad, int threads)
+{
+    SFX(Field) fd = {F, N, n, params, posed, grid_index, soa, poly, grids, hrbf_tiny, tiny};
+#pragma omp parallel for schedule(dynamic, 64) num_threads(threads) if (threads > 1)
+    for (int64_t bp = 0; bp < B * P; ++bp)
+        value[bp] = SFX(field_point)(&fd, bp / P, points + 3 * bp, grad + 3 * bp);
+}
+
+static inline int SFX(finite3)(const REAL *x)
+{
+    return isfinite(x[0]) && isfinite(x[1]) && isfinite(x[2]);
+}
+
+/* projection.py, project_to_iso: the iteration loop, in place on v (B, V, 3). iso (B, V);
+ * normals (B, V, 3) or NULL; max_step (B, V) or NULL; rings: neighbours (V, M) int64, ring
+ * weights (V, M), relaxable (V,) uint8, or neighbours NULL. Writes status (B, V) int8,
+ * initial residual (B, V) and the iterations run per pose (B,). Returns 0, or -1 when out of
+ * memory. */
+int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n, int64_t M,
+                          const REAL *params, const REAL *posed, const int64_t *grid_index,
+                          const REAL *soa, const REAL *poly, const REAL *grids, REAL hrbf_tiny,
+                          REAL *v, const REAL *iso, const REAL *normals, const REAL *max_step,
+                          const int64_t *neighbours, const REAL *ring_weights,
+                          const uint8_t *relaxable, const double *options,
+                          const int64_t *flags, int8_t *status, REAL *initial, int64_t *done,
+                          int threads)
+{
+    const REAL tiny = (REAL)options[OPT_TINY];
+    SFX(Field) fd = {F, N, n, params, posed, grid_index, soa, poly, grids, hrbf_tiny, tiny};
+    const REAL step = (REAL)options[OPT_STEP], tolerance = (REAL)options[OPT_TOLERANCE];
+    const REAL cos_contact = (REAL)options[OPT_COS_CONTACT];
+    const REAL exponent = (REAL)options[OPT_RELAX_EXPONENT];
+    const REAL min_gradient = (REAL)options[OPT_MIN_GRADIENT];
+    const REAL divergence = (REAL)options[OPT_DIVERGENCE];
+    const int64_t iterations = flags[FLAG_ITERATIONS], rollback = flags[FLAG_ROLLBACK];
+    const int relax = flags[FLAG_RELAX] && neighbours != NULL;
+    REAL *work = (REAL *)malloc(sizeof(REAL) * (size_t)(13 * V + 1));
+    uint8_t *active = (uint8_t *)malloc((size_t)V + 1);
+    if (!work || !active) { free(work); free(active); return -1; }
+    REAL *moved = work, *direction = work + 3 * V, *previous_direction = work + 6 * V;
+    REAL *previous_v = work + 9 * V, *mu = work + 12 * V;
+    for (int64_t b = 0; b < B; ++b) {
+        REAL *vb = v + 3 * b * V;
+        const REAL *isob = iso + b * V, *nb = normals ? normals + 3 * b * V : NULL;
+        const REAL *limit = max_step ? max_step + b * V : NULL;
+        int8_t *st = status + b * V;
+        REAL *init = initial + b * V;
+        for (int64_t i = 0; i < V; ++i) {
+            active[i] = 1; st[i] = MAX_ITERATIONS;
+            for (int c = 0; c < 3; ++c) {
+                previous_direction[3 * i + c] = 0;
+                previous_v[3 * i + c] = vb[3 * i + c];
+            }
+        }
+        done[b] = 0;
+        for (int64_t it = 0; it <= iterations; ++it) {
+            int any = 0;
+            /* Evaluate, classify, roll back contacts, take the clamped Newton step. */
+#pragma omp parallel for schedule(dynamic, 64) reduction(|| : any) num_threads(threads) if (threads > 1)
+            for (int64_t i = 0; i < V; ++i) {
+                REAL *x = vb + 3 * i;
+                if (!active[i]) {
+                    for (int c = 0; c < 3; ++c) moved[3 * i + c] = x[c];
+                    mu[i] = 0;
+                    continue;
+                }
+                REAL g[3];
+                REAL f = SFX(field_point)(&fd, b, x, g);
+                REAL residual = isob[i] - f, absolute = fabs(residual);
+                REAL gsq = g[0] * g[0] + g[1] * g[1] + g[2] * g[2];
+                if (it == 0) init[i] = absolute;
+                int finite = isfinite(f) && SFX(finite3)(g) && SFX(finite3)(x);
+                int diverged = !finite || absolute > divergence * init[i] + tolerance;
+                int converged = !diverged && absolute < tolerance;
+                int outside = !diverged && !converged && gsq < min_gradient;
+                REAL scale = 1 / SQRT(gsq > tiny ? gsq : tiny), d[3];
+                for (int c = 0; c < 3; ++c) d[c] = g[c] * scale;
+                const REAL *pd = previous_direction + 3 * i;
+                int contact = !diverged && !converged && !outside && it > 0
+                              && d[0] * pd[0] + d[1] * pd[1] + d[2] * pd[2] < cos_contact;
+                if (converged) st[i] = CONVERGED;
+                if (contact) st[i] = CONTACT;
+                if (outside) st[i] = OUTSIDE;
+                if (diverged) st[i] = DIVERGED;
+                if (contact && rollback == 1) {
+                    for (int c = 0; c < 3; ++c) x[c] = previous_v[3 * i + c];
+                } else if (contact && rollback == 2 && nb) {
+                    const REAL *ni = nb + 3 * i;
+                    REAL before = -(pd[0] * ni[0] + pd[1] * ni[1] + pd[2] * ni[2]);
+                    REAL after = -(d[0] * ni[0] + d[1] * ni[1] + d[2] * ni[2]);
+                    if (after < before)
+                        for (int c = 0; c < 3; ++c) x[c] = previous_v[3 * i + c];
+                }
+                if (converged || contact || outside || diverged) {
+                    active[i] = 0;
+                    for (int c = 0; c < 3; ++c) moved[3 * i + c] = x[c];
+                    mu[i] = 0;
+                    continue;
+                }
+                any = 1;
+                REAL amount = step * residual / (gsq > tiny ? gsq : tiny), s[3];
+                for (int c = 0; c < 3; ++c) s[c] = amount * g[c];
+                if (limit) {
+                    REAL length = SQRT(s[0] * s[0] + s[1] * s[1] + s[2] * s[2]);
+                    if (length > limit[i]) {
+                        REAL shrink = limit[i] / (length > tiny ? length : tiny);
+                        for (int c = 0; c < 3; ++c) s[c] = s[c] * shrink;
+                    }
+                }
+                for (int c = 0; c < 3; ++c) {
+                    moved[3 * i + c] = x[c] + s[c];
+                    direction[3 * i + c] = d[c];
+                }
+                REAL keep = 1 - absolute;
+                keep = keep < 0 ? 0 : (keep > 1 ? 1 : keep);
+                REAL m = 1 - POW(keep, exponent);
+                mu[i] = m < 0 ? 0 : (m > 1 ? 1 : m);
+            }
+            if (it == iterations || !any) break;
+            done[b] = it + 1;
+            /* Jacobi tangential relaxation from the stepped mesh (mesh_ops.relax_tangential). */
+#pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
+            for (int64_t i = 0; i < V; ++i) {
+                if (!active[i]) continue;
+                REAL *x = vb + 3 * i;
+                const REAL *mi = moved + 3 * i, *d = direction + 3 * i;
+                for (int c = 0; c < 3; ++c) previous_v[3 * i + c] = x[c];
+                if (relax && relaxable[i]) {
+                    REAL sum[3] = {0, 0, 0};
+                    for (int64_t m = 0; m < M; ++m) {
+                        const REAL *q = moved + 3 * neighbours[i * M + m];
+                        REAL o[3] = {q[0] - mi[0], q[1] - mi[1], q[2] - mi[2]};
+                        REAL along = o[0] * d[0] + o[1] * d[1] + o[2] * d[2];
+                        REAL w = ring_weights[i * M + m];
+                        for (int c = 0; c < 3; ++c) sum[c] = sum[c] + w * (o[c] - along * d[c]);
+                    }
+                    for (int c = 0; c < 3; ++c) {
+                        REAL target = mi[c] + sum[c];
+                        x[c] = mi[c] + mu[i] * (target - mi[c]);
+                    }
+                } else {
+                    for (int c = 0; c < 3; ++c) x[c] = mi[c];
+                }
+                for (int c = 0; c < 3; ++c) previous_direction[3 * i + c] = d[c];
+            }
+        }
+    }
+    free(work);
+    free(active);
+    return 0;
+}
+
+/* mesh_ops.py, smooth_contacts: the contact indicator (B, V) diffused `diffusion` times over the
+ * rings (b_i <- (b_i + sum_ring b_j) / (1 + valence_i)), then `passes` moves of each relaxable,
+ * unfrozen vertex towards its ring centroid by its band value, in place on v (B, V, 3); the
+ * band is written to band (B, V). Rings: neighbours (V, M) with the valence (V,) real entries
+ * first. frozen (B, V) uint8 or NULL. Returns 0, or -1 when out of memory. */
+int SFX(smooth_contacts)(int64_t B, int64_t V, int64_t M, REAL *v, const REAL *contact,
+                         const int64_t *neighbours, const int64_t *valence,
+                         const uint8_t *relaxable, const uint8_t *frozen, int64_t diffusion,
+                         int64_t passes, REAL *band, int threads)
+{
+    REAL *work = (REAL *)malloc(sizeof(REAL) * (size_t)(4 * V + 1));
+    if (!work) return -1;
+    REAL *other = work, *moved = work + V;
+    for (int64_t b = 0; b < B; ++b) {
+        REAL *vb = v + 3 * b * V, *bb = band + b * V;
+        const uint8_t *fb = frozen ? frozen + b * V : NULL;
+        memcpy(bb, contact + b * V, sizeof(REAL) * (size_t)V);
+        for (int64_t pass = 0; pass < diffusion; ++pass) {
+#pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
+            for (int64_t i = 0; i < V; ++i) {
+                REAL total = 0;
+                for (int64_t m = 0; m < valence[i]; ++m) total += bb[neighbours[i * M + m]];
+                other[i] = (bb[i] + total) / (1 + (REAL)valence[i]);
+            }
+            memcpy(bb, other, sizeof(REAL) * (size_t)V);
+        }
+        for (int64_t pass = 0; pass < passes; ++pass) {
+#pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
+            for (int64_t i = 0; i < V; ++i) {
+                REAL amount = (relaxable[i] && !(fb && fb[i])) ? bb[i] : 0;
+                for (int c = 0; c < 3; ++c) {
+                    REAL total = 0;
+                    for (int64_t m = 0; m < valence[i]; ++m) total += vb[3 * neighbours[i * M + m] + c];
+                    REAL average = valence[i] > 0 ? total / (REAL)valence[i] : vb[3 * i + c];
+                    moved[3 * i + c] = vb[3 * i + c] + amount * (average - vb[3 * i + c]);
+                }
+            }
+            memcpy(vb, moved, sizeof(REAL) * (size_t)(3 * V));
+        }
+    }
+    free(work);
+    return 0;
+}

@@ -1,0 +1,144 @@
+"""The fused CPU path of implicit skinning: the composed field and the projection loop in C.
+
+:class:`FusedField` wraps a :class:`~torchskin.implicit.fields.SkinningField` posed by one batch
+of transforms. Called on points it returns the composed value and gradient, like
+``field.evaluate(points, transforms)``; its :meth:`FusedField.loop` runs the iteration loop of
+:func:`~torchskin.implicit.projection.project_to_iso` (Newton steps, stopping rules, contact
+rollback, relaxation) in one call of ``torchskin/_kernels/implicit.c``, so a frame costs no
+Python per iteration. Both are exact replacements of the PyTorch path (same formulas, round-off
+apart; ``tests/test_kernels_implicit.py``) and are used only where that holds: CPU tensors of
+float32 or float64, no gradient wanted, every joint operator ``max`` (the default; the other
+operators take the PyTorch path), the kernels enabled (:func:`torchskin._kernels.use_kernels`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .. import _kernels
+from .._utils import eps_for
+from .compose import operator_code
+
+__all__ = ["FusedField", "fused_field", "field_tables"]
+
+_MAX = operator_code("max")
+# The HRBF loop of implicit_body.h runs in blocks of this many centres (CENTRE_BLOCK).
+_CENTRE_BLOCK = 16
+
+
+def field_tables(field, dtype: torch.dtype) -> dict:  # noqa: ANN001 - SkinningField
+    """The field's static arrays for the kernels, in ``dtype``, cached on the field.
+
+    The cache is keyed by the buffers' identities and versions, so :meth:`build_grids` or an
+    in-place edit of a buffer rebuilds it.
+    """
+    names = ("centers", "alpha", "beta", "poly", "offset", "scale", "radius", "seg_start",
+             "seg_end", "window", "grid_index", "grid_values", "grid_lo", "grid_hi")  # fmt: skip
+    key = (dtype, *((id(t := getattr(field, n)), t._version) for n in names))
+    cache = field.__dict__.setdefault("_fused_tables", {})
+    if cache.get(dtype, (None,))[0] == key:
+        return cache[dtype][1]
+
+    def cast(name: str) -> torch.Tensor:
+        return getattr(field, name).to(dtype)
+
+    radius, window = cast("radius"), cast("window")
+    params = torch.cat(
+        [
+            cast("seg_start"),
+            cast("seg_end"),
+            radius[:, None],
+            (window[0] * radius)[:, None],
+            (window[1] * radius)[:, None],
+            cast("offset"),
+            cast("scale")[:, None],
+            cast("grid_lo"),
+            cast("grid_hi"),
+        ],
+        dim=1,
+    ).contiguous()
+    soa = torch.cat([cast("centers"), cast("alpha")[..., None], cast("beta")], dim=-1)
+    pad = -soa.shape[1] % _CENTRE_BLOCK  # zero coefficients add exactly 0
+    soa = torch.cat([soa, soa.new_zeros(soa.shape[0], pad, 7)], dim=1)
+    grids = cast("grid_values")
+    if grids.shape[0] == 0:
+        grids = torch.zeros(1, 4, 1, 1, 1, dtype=dtype)
+    tables = {
+        "params": params,
+        "soa": soa.transpose(1, 2).contiguous(),
+        "poly": cast("poly").contiguous(),
+        "grid_index": field.grid_index.long().contiguous(),
+        "grids": grids.contiguous(),
+        "hrbf_tiny": eps_for(dtype, "tiny"),
+        "tiny": torch.finfo(dtype).tiny,
+    }
+    cache[dtype] = (key, tables)
+    return tables
+
+
+def _posed_table(field, transforms: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:  # noqa: ANN001
+    """``(B, F, 16)``: ``A^-1``, ``shift``, the posed capsule middle and its squared reach, as
+    :meth:`SkinningField._pair_fields` forms them (the reach from the Frobenius norm)."""
+    frames = transforms.to(dtype)[:, field.bones]  # (B, F, 4, 4)
+    linear = frames[..., :3, :3]
+    inverse = field._inverse(linear)
+    shift = (inverse @ frames[..., :3, 3:]).squeeze(-1)
+    start, end = field.seg_start.to(dtype), field.seg_end.to(dtype)
+    radius, window = field.radius.to(dtype), field.window.to(dtype)
+    middle = (linear @ ((start + end) / 2)[None, :, :, None]).squeeze(-1) + frames[..., :3, 3]
+    # The Frobenius norm bounds the spectral one (SkinningField's): a looser sphere, the same
+    # pairs after the capsule test, and no SVD per call.
+    stretch = torch.linalg.matrix_norm(linear)
+    reach = ((end - start).norm(dim=-1) / 2 + window[1] * radius) * stretch
+    reach = reach * (1 + 1e-6) + 1e-12
+    return torch.cat([inverse.flatten(-2), shift, middle, (reach * reach)[..., None]], -1)
+
+
+class FusedField:
+    """A :class:`SkinningField` posed by ``transforms (B, J, 4, 4)``, evaluated in C.
+
+    ``fused(points (B, P, 3)) -> (values (B, P), gradients (B, P, 3))``, the
+    :data:`~torchskin.implicit.projection.FieldFunction` of the posed field.
+    """
+
+    def __init__(self, field, transforms: torch.Tensor, dtype: torch.dtype) -> None:  # noqa: ANN001
+        self.dtype = dtype
+        self.tables = field_tables(field, dtype)
+        self.posed = _posed_table(field, transforms, dtype).contiguous()
+
+    def __call__(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        values, grads = _kernels.implicit_field(points.to(self.dtype), self.tables, self.posed)
+        return values.to(points.dtype), grads.to(points.dtype)
+
+    def loop(
+        self,
+        vertices: torch.Tensor,
+        iso: torch.Tensor,
+        options: dict,
+        rings,  # noqa: ANN001 - RestNeighbourhood or None
+        normals: torch.Tensor | None,
+        max_step: torch.Tensor | float | None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
+        """The projection's iteration loop; see :func:`torchskin._kernels.implicit_project`."""
+        dtype = vertices.dtype
+        if max_step is not None and not isinstance(max_step, torch.Tensor):
+            max_step = torch.tensor(float(max_step), dtype=dtype)
+        rollback = options["contact_rollback"]
+        mode = 1 if rollback is True else (2 if rollback == "auto" and normals is not None else 0)
+        numbers = {**options, "cos_contact": math.cos(math.radians(options["contact_angle"]))}
+        return _kernels.implicit_project(
+            vertices, iso, self.tables, self.posed, numbers, normals, max_step, rings, mode
+        )
+
+
+def fused_field(field, points: torch.Tensor, transforms: torch.Tensor) -> FusedField | None:  # noqa: ANN001
+    """A :class:`FusedField` where the fused path is an exact replacement, else None."""
+    if points.dtype != transforms.dtype or points.dtype not in (torch.float32, torch.float64):
+        return None
+    if bool((field.codes != _MAX).any()):
+        return None
+    if not _kernels.inference_available(points, transforms, *field.buffers()):
+        return None
+    return FusedField(field, transforms, points.dtype)
