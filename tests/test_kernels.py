@@ -38,7 +38,8 @@ def test_kernels_load_and_share_torch_openmp() -> None:
     assert len(runtimes) == 1, runtimes  # one OpenMP pool: torch's
 
 
-@pytest.mark.parametrize("poses", [1, 3, 4, 37])
+# 16, 32, 48, 128 poses exercise the 16x16 register-tile stores (full and partial blocks).
+@pytest.mark.parametrize("poses", [1, 3, 4, 16, 37, 48, 128])
 def test_lbs_kernel_matches_torch_path(poses: int, dtype: torch.dtype, generator) -> None:
     verts, weights, indices = _rig(301, 7, 4, dtype, generator)
     transforms = _affine(poses, 7, dtype, generator)
@@ -251,3 +252,47 @@ def test_kernels_take_non_contiguous_inputs(poses: int, generator) -> None:
     value, _ = _kernels.hrbf_forward(points, centers, alpha, beta, poly.T.contiguous().T, 1e-30)
     again, _ = _kernels.hrbf_forward(points, centers, alpha, beta, poly.contiguous(), 1e-30)
     assert torch.equal(value, again)
+
+
+@pytest.mark.parametrize("kernels", [True, False])
+def test_lbs_layer_writes_into_out(kernels: bool, generator) -> None:
+    verts, weights, indices = _rig(70, 5, 3, torch.float32, generator)
+    layer = LinearBlendSkinning(verts, weights, indices)
+    transforms = _affine(6, 5, torch.float32, generator).reshape(2, 3, 5, 4, 4)
+    expected = layer(transforms)
+    with _kernels.use_kernels(kernels), torch.no_grad():
+        buffer = torch.full((2, 3, 70, 3), float("nan"))
+        result = layer(transforms, out=buffer)
+        assert result is buffer
+        assert_close(buffer, expected)
+        strided = torch.full((70, 3, 2, 3), float("nan")).permute(2, 3, 0, 1)
+        assert_close(layer(transforms, out=strided), expected)  # non-contiguous: copied in
+
+
+def test_lbs_layer_out_errors_name_the_problem(generator) -> None:
+    from torchskin.errors import DTypeError, ShapeError, ValueCheckError
+
+    verts, weights, indices = _rig(20, 4, 2, torch.float32, generator)
+    layer = LinearBlendSkinning(verts, weights, indices)
+    transforms = _affine(3, 4, torch.float32, generator)
+    with pytest.raises(ShapeError, match="`out` must have shape \\(3, 20, 3\\)"):
+        layer(transforms, out=torch.empty(3, 21, 3))
+    with pytest.raises(DTypeError, match="`out` must be torch.float32"):
+        layer(transforms, out=torch.empty(3, 20, 3, dtype=torch.float64))
+    with pytest.raises(ValueCheckError, match="does not support autograd"):
+        layer(transforms.requires_grad_(), out=torch.empty(3, 20, 3))
+
+
+@pytest.mark.parametrize("pivot", ["max_weight", "first", "running"])
+def test_dense_weights_take_the_kernels_and_match_the_functionals(pivot: str, generator) -> None:
+    verts, weights, indices = _rig(150, 9, 3, torch.float64, generator)
+    dense = torch.zeros(150, 9, dtype=torch.float64).scatter_add_(1, indices, weights)
+    transforms = random_rigid(20, 9, dtype=torch.float64, generator=generator)
+    lbs, dqs = LinearBlendSkinning(verts, dense), DualQuaternionSkinning(verts, dense, pivot=pivot)
+    assert lbs.kernel_indices.shape[1] <= 3 and dqs.kernel_indices.shape[1] <= 3
+    with _kernels.use_kernels(False):
+        lbs_ref = linear_blend_skinning(verts, dense, transforms)
+        dqs_ref = dual_quaternion_skinning(verts, dense, transforms, pivot=pivot)
+    assert_close(lbs(transforms), lbs_ref)
+    assert_close(dqs(transforms), dqs_ref)
+    assert lbs.weights.shape == (150, 9)  # the layer still reports its dense weights

@@ -21,36 +21,110 @@
 #define VB 32
 #define PB 32
 
-#define LBS_FORWARD(NAME, REAL)                                                                   \
+/* Writing a block's accumulators acc[VB][3][PB] ((vertex, coordinate) rows, pose columns) into
+ * out (B, V, 3) is a transpose. store_tiles_* does it for a full block of nb (a multiple of 16)
+ * float32 poses in 16x16 AVX-512 register tiles and returns 1; 0 means "use the scalar loop". */
+#if defined(__AVX2__) || defined(__AVX512F__)
+#include <immintrin.h>
+#endif
+#if defined(__AVX512F__)
+static inline void transpose16_store(const float *src, int64_t src_stride, float *dst,
+                                     int64_t dst_stride)
+{
+    /* dst[c * dst_stride + r] = src[r * src_stride + c], r, c < 16. */
+    __m512 r[16], t[16];
+    for (int i = 0; i < 16; ++i) r[i] = _mm512_loadu_ps(src + i * src_stride);
+    for (int i = 0; i < 16; i += 2) {
+        t[i] = _mm512_unpacklo_ps(r[i], r[i + 1]);
+        t[i + 1] = _mm512_unpackhi_ps(r[i], r[i + 1]);
+    }
+    /* u[g][q] = r[4g + q]: 128-bit lane L holds column 4L + q of rows 4g..4g+3 */
+    for (int g = 0; g < 4; ++g) {
+        __m512d a = _mm512_castps_pd(t[4 * g]), b = _mm512_castps_pd(t[4 * g + 1]);
+        __m512d c = _mm512_castps_pd(t[4 * g + 2]), d = _mm512_castps_pd(t[4 * g + 3]);
+        r[4 * g] = _mm512_castpd_ps(_mm512_unpacklo_pd(a, c));
+        r[4 * g + 1] = _mm512_castpd_ps(_mm512_unpackhi_pd(a, c));
+        r[4 * g + 2] = _mm512_castpd_ps(_mm512_unpacklo_pd(b, d));
+        r[4 * g + 3] = _mm512_castpd_ps(_mm512_unpackhi_pd(b, d));
+    }
+    for (int q = 0; q < 4; ++q) {
+        __m512 x0 = _mm512_shuffle_f32x4(r[q], r[4 + q], 0x88);
+        __m512 x1 = _mm512_shuffle_f32x4(r[q], r[4 + q], 0xDD);
+        __m512 y0 = _mm512_shuffle_f32x4(r[8 + q], r[12 + q], 0x88);
+        __m512 y1 = _mm512_shuffle_f32x4(r[8 + q], r[12 + q], 0xDD);
+        _mm512_storeu_ps(dst + (0 + q) * dst_stride, _mm512_shuffle_f32x4(x0, y0, 0x88));
+        _mm512_storeu_ps(dst + (8 + q) * dst_stride, _mm512_shuffle_f32x4(x0, y0, 0xDD));
+        _mm512_storeu_ps(dst + (4 + q) * dst_stride, _mm512_shuffle_f32x4(x1, y1, 0x88));
+        _mm512_storeu_ps(dst + (12 + q) * dst_stride, _mm512_shuffle_f32x4(x1, y1, 0xDD));
+    }
+}
+
+static inline int store_tiles_f32(const float *acc, int64_t rows, int64_t nb, float *out,
+                                  int64_t out_stride)
+{
+    if (nb % 16 != 0 || rows % 16 != 0) return 0;
+    for (int64_t c0 = 0; c0 < nb; c0 += 16)
+        for (int64_t r0 = 0; r0 < rows; r0 += 16)
+            transpose16_store(acc + r0 * PB + c0, PB, out + c0 * out_stride + r0, out_stride);
+    return 1;
+}
+#else
+static inline int store_tiles_f32(const float *acc, int64_t rows, int64_t nb, float *out,
+                                  int64_t out_stride)
+{
+    (void)acc; (void)rows; (void)nb; (void)out; (void)out_stride;
+    return 0;
+}
+#endif
+static inline int store_tiles_f64(const double *acc, int64_t rows, int64_t nb, double *out,
+                                  int64_t out_stride)
+{
+    (void)acc; (void)rows; (void)nb; (void)out; (void)out_stride;
+    return 0;
+}
+
+/* One vertex block of LBS for W poses (W a compile-time constant where it can be, so the pose
+ * loop is unrolled and each vertex's accumulators stay in registers across its influences). */
+#define LBS_BLOCK(REAL, W)                                                                        \
+    for (int64_t v = v0; v < v1; ++v) {                                                           \
+        REAL a0[PB], a1[PB], a2[PB];                                                              \
+        for (int64_t b = 0; b < (W); ++b) { a0[b] = 0; a1[b] = 0; a2[b] = 0; }                   \
+        REAL x = rest[3 * v], y = rest[3 * v + 1], z = rest[3 * v + 2];                           \
+        for (int64_t k = 0; k < K; ++k) {                                                         \
+            REAL w = weights[v * K + k];                                                          \
+            if (w == 0) continue;                                                                 \
+            const REAL *t = table + indices[v * K + k] * 12 * pw;                                 \
+            REAL wx = w * x, wy = w * y, wz = w * z;                                              \
+            _Pragma("omp simd")                                                                   \
+            for (int64_t b = 0; b < (W); ++b) {                                                   \
+                a0[b] += wx * t[b] + wy * t[pw + b] + wz * t[2 * pw + b] + w * t[3 * pw + b];     \
+                a1[b] += wx * t[4 * pw + b] + wy * t[5 * pw + b] + wz * t[6 * pw + b]            \
+                         + w * t[7 * pw + b];                                                     \
+                a2[b] += wx * t[8 * pw + b] + wy * t[9 * pw + b] + wz * t[10 * pw + b]           \
+                         + w * t[11 * pw + b];                                                    \
+            }                                                                                     \
+        }                                                                                         \
+        REAL *c0 = acc[v - v0][0], *c1 = acc[v - v0][1], *c2 = acc[v - v0][2];                    \
+        for (int64_t b = 0; b < (W); ++b) { c0[b] = a0[b]; c1[b] = a1[b]; c2[b] = a2[b]; }        \
+    }
+
+#define LBS_FORWARD(NAME, REAL, STORE)                                                            \
 void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *rest, const REAL *weights,      \
           const int64_t *indices, const REAL *affine, REAL *out, int threads)                      \
 {                                                                                                 \
     int64_t blocks = (V + VB - 1) / VB;                                                           \
     for (int64_t b0 = 0; b0 < B; b0 += pw) {                                                      \
         int64_t nb = B - b0 < pw ? B - b0 : pw;                                                   \
+        const REAL *table = affine + (b0 / pw) * J * 12 * pw;                                     \
         _Pragma("omp parallel for schedule(static) num_threads(threads) if(threads > 1)")         \
         for (int64_t blk = 0; blk < blocks; ++blk) {                                              \
             REAL acc[VB][3][PB];                                                                  \
             int64_t v0 = blk * VB, v1 = v0 + VB < V ? v0 + VB : V;                                \
-            for (int64_t v = v0; v < v1; ++v) {                                                   \
-                REAL *a0 = acc[v - v0][0], *a1 = acc[v - v0][1], *a2 = acc[v - v0][2];            \
-                for (int64_t b = 0; b < nb; ++b) { a0[b] = 0; a1[b] = 0; a2[b] = 0; }             \
-                REAL x = rest[3 * v], y = rest[3 * v + 1], z = rest[3 * v + 2];                   \
-                for (int64_t k = 0; k < K; ++k) {                                                 \
-                    REAL w = weights[v * K + k];                                                  \
-                    if (w == 0) continue;                                                         \
-                    const REAL *t = affine + ((b0 / pw) * J + indices[v * K + k]) * 12 * pw;                    \
-                    REAL wx = w * x, wy = w * y, wz = w * z;                                      \
-                    _Pragma("omp simd")                                                           \
-                    for (int64_t b = 0; b < nb; ++b) {                                            \
-                        a0[b] += wx * t[b] + wy * t[pw + b] + wz * t[2 * pw + b] + w * t[3 * pw + b]; \
-                        a1[b] += wx * t[4 * pw + b] + wy * t[5 * pw + b] + wz * t[6 * pw + b]        \
-                                 + w * t[7 * pw + b];                                              \
-                        a2[b] += wx * t[8 * pw + b] + wy * t[9 * pw + b] + wz * t[10 * pw + b]       \
-                                 + w * t[11 * pw + b];                                             \
-                    }                                                                             \
-                }                                                                                 \
-            }                                                                                     \
+            if (pw == 32 && nb == 32) { LBS_BLOCK(REAL, 32) }                                     \
+            else if (pw == 16 && nb == 16) { LBS_BLOCK(REAL, 16) }                                \
+            else { LBS_BLOCK(REAL, nb) }                                                          \
+            if (v1 - v0 == VB && STORE(&acc[0][0][0], 3 * VB, nb, out + (b0 * V + v0) * 3, 3 * V)) \
+                continue;                                                                         \
             for (int64_t b = 0; b < nb; ++b) {                                                    \
                 REAL *o = out + ((b0 + b) * V + v0) * 3;                                          \
                 for (int64_t v = 0; v < v1 - v0; ++v) {                                           \
@@ -62,30 +136,59 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *re
     }                                                                                             \
 }
 
-/* LBS for few poses: affine (B, J, 12) pose-major; each vertex blends its 3x4 matrix first. */
-#define LBS_FORWARD_FEW(NAME, REAL)                                                               \
+/* LBS for few poses: affine (B, J, 12) pose-major; each vertex blends its 3x4 matrix first, in
+ * twelve scalar accumulators (an array here is spilled and reloaded through store forwarding). */
+#define LBS_FEW_VERTEX(REAL)                                                                      \
+    {                                                                                             \
+        REAL m0 = 0, m1 = 0, m2 = 0, m3 = 0, m4 = 0, m5 = 0, m6 = 0, m7 = 0, m8 = 0, m9 = 0;      \
+        REAL m10 = 0, m11 = 0;                                                                    \
+        for (int64_t k = 0; k < K; ++k) {                                                         \
+            REAL w = weights[v * K + k];                                                          \
+            const REAL *t = pose + indices[v * K + k] * 12;                                       \
+            m0 += w * t[0]; m1 += w * t[1]; m2 += w * t[2]; m3 += w * t[3];                       \
+            m4 += w * t[4]; m5 += w * t[5]; m6 += w * t[6]; m7 += w * t[7];                       \
+            m8 += w * t[8]; m9 += w * t[9]; m10 += w * t[10]; m11 += w * t[11];                   \
+        }                                                                                         \
+        REAL x = rest[3 * v], y = rest[3 * v + 1], z = rest[3 * v + 2];                           \
+        o[3 * v] = m0 * x + m1 * y + m2 * z + m3;                                                 \
+        o[3 * v + 1] = m4 * x + m5 * y + m6 * z + m7;                                             \
+        o[3 * v + 2] = m8 * x + m9 * y + m10 * z + m11;                                           \
+    }
+
+#define LBS_FORWARD_FEW(NAME, REAL, VERTEX)                                                       \
 void NAME(int64_t V, int64_t K, int64_t J, int64_t B, const REAL *rest, const REAL *weights,      \
           const int64_t *indices, const REAL *affine, REAL *out, int threads)                      \
 {                                                                                                 \
+    (void)J;                                                                                      \
     for (int64_t b = 0; b < B; ++b) {                                                             \
         const REAL *pose = affine + b * J * 12;                                                   \
         REAL *o = out + b * V * 3;                                                                \
         _Pragma("omp parallel for schedule(static) num_threads(threads) if(threads > 1)")        \
-        for (int64_t v = 0; v < V; ++v) {                                                         \
-            REAL m[12] = {0};                                                                     \
-            for (int64_t k = 0; k < K; ++k) {                                                     \
-                REAL w = weights[v * K + k];                                                      \
-                const REAL *t = pose + indices[v * K + k] * 12;                                   \
-                _Pragma("omp simd")                                                               \
-                for (int r = 0; r < 12; ++r) m[r] += w * t[r];                                    \
-            }                                                                                     \
-            REAL x = rest[3 * v], y = rest[3 * v + 1], z = rest[3 * v + 2];                       \
-            o[3 * v] = m[0] * x + m[1] * y + m[2] * z + m[3];                                     \
-            o[3 * v + 1] = m[4] * x + m[5] * y + m[6] * z + m[7];                                 \
-            o[3 * v + 2] = m[8] * x + m[9] * y + m[10] * z + m[11];                               \
-        }                                                                                         \
+        for (int64_t v = 0; v < V; ++v) VERTEX                                                    \
     }                                                                                             \
 }
+
+#if defined(__AVX512F__)
+/* float32 with AVX-512: the 3x4 blend in one register (masked 12-float loads), the three row
+ * products summed within 128-bit lanes and compress-stored as x, y, z. */
+#define LBS_FEW_VERTEX_AVX512                                                                     \
+    {                                                                                             \
+        __m512 m = _mm512_setzero_ps();                                                           \
+        for (int64_t k = 0; k < K; ++k) {                                                         \
+            __m512 t = _mm512_maskz_loadu_ps(0x0FFF, pose + indices[v * K + k] * 12);             \
+            m = _mm512_fmadd_ps(_mm512_set1_ps(weights[v * K + k]), t, m);                        \
+        }                                                                                         \
+        __m128 p = _mm_set_ps(1.0f, rest[3 * v + 2], rest[3 * v + 1], rest[3 * v]);              \
+        __m512 prod = _mm512_mul_ps(m, _mm512_broadcast_f32x4(p));                                \
+        prod = _mm512_add_ps(prod, _mm512_permute_ps(prod, _MM_SHUFFLE(2, 3, 0, 1)));             \
+        prod = _mm512_add_ps(prod, _mm512_permute_ps(prod, _MM_SHUFFLE(1, 0, 3, 2)));             \
+        _mm512_mask_compressstoreu_ps(o + 3 * v, 0x0111, prod);                                   \
+    }
+LBS_FORWARD_FEW(lbs_forward_few_f32, float, LBS_FEW_VERTEX_AVX512)
+#else
+LBS_FORWARD_FEW(lbs_forward_few_f32, float, LBS_FEW_VERTEX(float))
+#endif
+LBS_FORWARD_FEW(lbs_forward_few_f64, double, LBS_FEW_VERTEX(double))
 
 /* Backward of LBS. grad_out (B, V, 3). Outputs (each may be NULL):
  *   grad_affine (J, 12, B): accumulated per thread in scratch (threads, J, 12, B), then summed;
@@ -235,7 +338,59 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, const REAL *rest, const RE
  * Signs: +1 where the influence's quaternion has a non-negative dot with the pivot's (mode 0), or
  * with the running blend of the influences before it (running = 1). Then the closed form
  * p + (2/|b0|^2)(d0 x (d0 x p + a0 p + de) + a0 de - ae d0). */
-#define DQS_FORWARD(NAME, REAL, RIGID)                                                              \
+/* One vertex block of DQS for W poses (a compile-time constant where it can be, as LBS_BLOCK). */
+#define DQS_BLOCK(REAL, RIGID, W)                                                                 \
+    for (int64_t v = v0; v < v1; ++v) {                                                           \
+        REAL q[8][PB];                                                                            \
+        for (int c = 0; c < 8; ++c) for (int64_t b = 0; b < (W); ++b) q[c][b] = 0;                \
+        REAL x = rest[3 * v], y = rest[3 * v + 1], z = rest[3 * v + 2];                           \
+        const REAL *p = running ? NULL : rtable + pivots[v] * 4 * pw;                             \
+        for (int64_t k = 0; k < K; ++k) {                                                         \
+            REAL w = weights[v * K + k];                                                          \
+            if (w == 0) continue;                                                                 \
+            int64_t j = indices[v * K + k];                                                       \
+            const REAL *r = rtable + j * 4 * pw, *g = dtable + j * (RIGID ? 4 : 16) * pw;         \
+            _Pragma("omp simd")                                                                   \
+            for (int64_t b = 0; b < (W); ++b) {                                                   \
+                REAL d = running                                                                  \
+                    ? q[0][b] * r[b] + q[1][b] * r[pw + b] + q[2][b] * r[2 * pw + b]                \
+                      + q[3][b] * r[3 * pw + b]                                                    \
+                    : p[b] * r[b] + p[pw + b] * r[pw + b] + p[2 * pw + b] * r[2 * pw + b]         \
+                      + p[3 * pw + b] * r[3 * pw + b];                                            \
+                REAL s = d < 0 ? -w : w;                                                          \
+                q[0][b] += s * r[b]; q[1][b] += s * r[pw + b];                                     \
+                q[2][b] += s * r[2 * pw + b]; q[3][b] += s * r[3 * pw + b];                         \
+                if (RIGID) {                                                                      \
+                    q[4][b] += s * g[b]; q[5][b] += s * g[pw + b];                                \
+                    q[6][b] += s * g[2 * pw + b]; q[7][b] += s * g[3 * pw + b];                   \
+                } else {                                                                          \
+                    q[4][b] += s * (g[b] * x + g[pw + b] * y + g[2 * pw + b] * z + g[3 * pw + b]);  \
+                    q[5][b] += s * (g[4 * pw + b] * x + g[5 * pw + b] * y + g[6 * pw + b] * z      \
+                                    + g[7 * pw + b]);                                             \
+                    q[6][b] += s * (g[8 * pw + b] * x + g[9 * pw + b] * y + g[10 * pw + b] * z     \
+                                    + g[11 * pw + b]);                                            \
+                    q[7][b] += s * (g[12 * pw + b] * x + g[13 * pw + b] * y                        \
+                                    + g[14 * pw + b] * z + g[15 * pw + b]);                        \
+                }                                                                                 \
+            }                                                                                     \
+        }                                                                                         \
+        REAL *o0 = acc[v - v0][0], *o1 = acc[v - v0][1], *o2 = acc[v - v0][2];                    \
+        _Pragma("omp simd")                                                                       \
+        for (int64_t b = 0; b < (W); ++b) {                                                       \
+            REAL a0 = q[0][b], dx = q[1][b], dy = q[2][b], dz = q[3][b];                          \
+            REAL ae = q[4][b], ex = q[5][b], ey = q[6][b], ez = q[7][b];                          \
+            REAL n2 = a0 * a0 + dx * dx + dy * dy + dz * dz;                                      \
+            REAL scale = 2 / (n2 > eps ? n2 : eps);                                               \
+            REAL ux = dy * z - dz * y + a0 * x + ex;                                              \
+            REAL uy = dz * x - dx * z + a0 * y + ey;                                              \
+            REAL uz = dx * y - dy * x + a0 * z + ez;                                              \
+            o0[b] = x + scale * (dy * uz - dz * uy + a0 * ex - ae * dx);                          \
+            o1[b] = y + scale * (dz * ux - dx * uz + a0 * ey - ae * dy);                          \
+            o2[b] = z + scale * (dx * uy - dy * ux + a0 * ez - ae * dz);                          \
+        }                                                                                         \
+    }
+
+#define DQS_FORWARD(NAME, REAL, RIGID, STORE)                                                     \
 void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *rest, const REAL *weights,      \
           const int64_t *indices, const int64_t *pivots, int running, const REAL *real,            \
           const REAL *dual, REAL eps, REAL *out, int threads)                                      \
@@ -243,59 +398,17 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *re
     int64_t blocks = (V + VB - 1) / VB;                                                           \
     for (int64_t b0 = 0; b0 < B; b0 += pw) {                                                      \
         int64_t nb = B - b0 < pw ? B - b0 : pw;                                                   \
+        const REAL *rtable = real + (b0 / pw) * J * 4 * pw;                                       \
+        const REAL *dtable = dual + (b0 / pw) * J * (RIGID ? 4 : 16) * pw;                        \
         _Pragma("omp parallel for schedule(static) num_threads(threads) if(threads > 1)")         \
         for (int64_t blk = 0; blk < blocks; ++blk) {                                              \
             REAL acc[VB][3][PB];                                                                  \
-            REAL q[8][PB];                                                                        \
             int64_t v0 = blk * VB, v1 = v0 + VB < V ? v0 + VB : V;                                \
-            for (int64_t v = v0; v < v1; ++v) {                                                   \
-                for (int c = 0; c < 8; ++c) for (int64_t b = 0; b < nb; ++b) q[c][b] = 0;         \
-                REAL x = rest[3 * v], y = rest[3 * v + 1], z = rest[3 * v + 2];                   \
-                const REAL *p = running ? NULL : real + ((b0 / pw) * J + pivots[v]) * 4 * pw;                   \
-                for (int64_t k = 0; k < K; ++k) {                                                 \
-                    REAL w = weights[v * K + k];                                                  \
-                    if (w == 0) continue;                                                         \
-                    int64_t j = indices[v * K + k];                                               \
-                    const REAL *r = real + ((b0 / pw) * J + j) * 4 * pw, *g = dual + ((b0 / pw) * J + j) * (RIGID ? 4 : 16) * pw;           \
-                    _Pragma("omp simd")                                                           \
-                    for (int64_t b = 0; b < nb; ++b) {                                            \
-                        REAL d = running                                                          \
-                            ? q[0][b] * r[b] + q[1][b] * r[pw + b] + q[2][b] * r[2 * pw + b]        \
-                              + q[3][b] * r[3 * pw + b]                                            \
-                            : p[b] * r[b] + p[pw + b] * r[pw + b] + p[2 * pw + b] * r[2 * pw + b]     \
-                              + p[3 * pw + b] * r[3 * pw + b];                                      \
-                        REAL s = d < 0 ? -w : w;                                                  \
-                        q[0][b] += s * r[b]; q[1][b] += s * r[pw + b];                             \
-                        q[2][b] += s * r[2 * pw + b]; q[3][b] += s * r[3 * pw + b];                 \
-                        if (RIGID) {                                                              \
-                            q[4][b] += s * g[b]; q[5][b] += s * g[pw + b];                        \
-                            q[6][b] += s * g[2 * pw + b]; q[7][b] += s * g[3 * pw + b];           \
-                        } else {                                                                  \
-                        q[4][b] += s * (g[b] * x + g[pw + b] * y + g[2 * pw + b] * z + g[3 * pw + b]); \
-                        q[5][b] += s * (g[4 * pw + b] * x + g[5 * pw + b] * y + g[6 * pw + b] * z    \
-                                        + g[7 * pw + b]);                                          \
-                        q[6][b] += s * (g[8 * pw + b] * x + g[9 * pw + b] * y + g[10 * pw + b] * z   \
-                                        + g[11 * pw + b]);                                         \
-                        q[7][b] += s * (g[12 * pw + b] * x + g[13 * pw + b] * y                     \
-                                        + g[14 * pw + b] * z + g[15 * pw + b]);                     \
-                        }                                                                         \
-                    }                                                                             \
-                }                                                                                 \
-                REAL *o0 = acc[v - v0][0], *o1 = acc[v - v0][1], *o2 = acc[v - v0][2];            \
-                _Pragma("omp simd")                                                               \
-                for (int64_t b = 0; b < nb; ++b) {                                                \
-                    REAL a0 = q[0][b], dx = q[1][b], dy = q[2][b], dz = q[3][b];                  \
-                    REAL ae = q[4][b], ex = q[5][b], ey = q[6][b], ez = q[7][b];                  \
-                    REAL n2 = a0 * a0 + dx * dx + dy * dy + dz * dz;                              \
-                    REAL scale = 2 / (n2 > eps ? n2 : eps);                                       \
-                    REAL ux = dy * z - dz * y + a0 * x + ex;                                      \
-                    REAL uy = dz * x - dx * z + a0 * y + ey;                                      \
-                    REAL uz = dx * y - dy * x + a0 * z + ez;                                      \
-                    o0[b] = x + scale * (dy * uz - dz * uy + a0 * ex - ae * dx);                  \
-                    o1[b] = y + scale * (dz * ux - dx * uz + a0 * ey - ae * dy);                  \
-                    o2[b] = z + scale * (dx * uy - dy * ux + a0 * ez - ae * dz);                  \
-                }                                                                                 \
-            }                                                                                     \
+            if (pw == 32 && nb == 32) { DQS_BLOCK(REAL, RIGID, 32) }                              \
+            else if (pw == 16 && nb == 16) { DQS_BLOCK(REAL, RIGID, 16) }                         \
+            else { DQS_BLOCK(REAL, RIGID, nb) }                                                   \
+            if (v1 - v0 == VB && STORE(&acc[0][0][0], 3 * VB, nb, out + (b0 * V + v0) * 3, 3 * V)) \
+                continue;                                                                         \
             for (int64_t b = 0; b < nb; ++b) {                                                    \
                 REAL *o = out + ((b0 + b) * V + v0) * 3;                                          \
                 for (int64_t v = 0; v < v1 - v0; ++v) {                                           \
@@ -308,33 +421,38 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *re
 }
 
 /* DQS for few poses: real (B, J, 4) and dual (B, J, 16) pose-major; one vertex at a time. */
-#define DQS_FORWARD_FEW(NAME, REAL)                                                               \
+#define DQS_FORWARD_FEW(NAME, REAL, RIGID)                                                        \
 void NAME(int64_t V, int64_t K, int64_t J, int64_t B, const REAL *rest, const REAL *weights,      \
           const int64_t *indices, const int64_t *pivots, int running, const REAL *real,            \
           const REAL *dual, REAL eps, REAL *out, int threads)                                      \
 {                                                                                                 \
     for (int64_t b = 0; b < B; ++b) {                                                             \
-        const REAL *rb = real + b * J * 4, *gb = dual + b * J * 16;                               \
+        const REAL *rb = real + b * J * 4, *gb = dual + b * J * (RIGID ? 4 : 16);                 \
         REAL *ob = out + b * V * 3;                                                               \
         _Pragma("omp parallel for schedule(static) num_threads(threads) if(threads > 1)")        \
         for (int64_t v = 0; v < V; ++v) {                                                         \
             REAL x = rest[3 * v], y = rest[3 * v + 1], z = rest[3 * v + 2];                       \
-            REAL q[8] = {0};                                                                      \
-            const REAL *p = running ? q : rb + pivots[v] * 4;                                     \
+            /* scalar accumulators: an array aliased by the running pivot stays in memory */      \
+            REAL a0 = 0, dx = 0, dy = 0, dz = 0, ae = 0, ex = 0, ey = 0, ez = 0;                  \
+            const REAL *p = running ? NULL : rb + pivots[v] * 4;                                  \
             for (int64_t k = 0; k < K; ++k) {                                                     \
                 REAL w = weights[v * K + k];                                                      \
                 if (w == 0) continue;                                                             \
                 int64_t j = indices[v * K + k];                                                   \
-                const REAL *r = rb + j * 4, *g = gb + j * 16;                                     \
-                REAL d = p[0] * r[0] + p[1] * r[1] + p[2] * r[2] + p[3] * r[3];                   \
+                const REAL *r = rb + j * 4, *g = gb + j * (RIGID ? 4 : 16);                       \
+                REAL d = running ? a0 * r[0] + dx * r[1] + dy * r[2] + dz * r[3]                  \
+                                 : p[0] * r[0] + p[1] * r[1] + p[2] * r[2] + p[3] * r[3];         \
                 REAL s = d < 0 ? -w : w;                                                          \
-                q[0] += s * r[0]; q[1] += s * r[1]; q[2] += s * r[2]; q[3] += s * r[3];           \
-                for (int c = 0; c < 4; ++c)                                                       \
-                    q[4 + c] += s * (g[4 * c] * x + g[4 * c + 1] * y + g[4 * c + 2] * z           \
-                                     + g[4 * c + 3]);                                             \
+                a0 += s * r[0]; dx += s * r[1]; dy += s * r[2]; dz += s * r[3];                   \
+                if (RIGID) { /* G_j is its translation column: the dual quaternion itself */     \
+                    ae += s * g[0]; ex += s * g[1]; ey += s * g[2]; ez += s * g[3];               \
+                } else {                                                                          \
+                    ae += s * (g[0] * x + g[1] * y + g[2] * z + g[3]);                            \
+                    ex += s * (g[4] * x + g[5] * y + g[6] * z + g[7]);                            \
+                    ey += s * (g[8] * x + g[9] * y + g[10] * z + g[11]);                          \
+                    ez += s * (g[12] * x + g[13] * y + g[14] * z + g[15]);                        \
+                }                                                                                 \
             }                                                                                     \
-            REAL a0 = q[0], dx = q[1], dy = q[2], dz = q[3];                                      \
-            REAL ae = q[4], ex = q[5], ey = q[6], ez = q[7];                                      \
             REAL n2 = a0 * a0 + dx * dx + dy * dy + dz * dz;                                      \
             REAL scale = 2 / (n2 > eps ? n2 : eps);                                               \
             REAL ux = dy * z - dz * y + a0 * x + ex;                                              \
@@ -347,20 +465,77 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, const REAL *rest, const RE
     }                                                                                             \
 }
 
-LBS_FORWARD(lbs_forward_f32, float)
-LBS_FORWARD(lbs_forward_f64, double)
-LBS_FORWARD_FEW(lbs_forward_few_f32, float)
-LBS_FORWARD_FEW(lbs_forward_few_f64, double)
+LBS_FORWARD(lbs_forward_f32, float, store_tiles_f32)
+LBS_FORWARD(lbs_forward_f64, double, store_tiles_f64)
 LBS_BACKWARD(lbs_backward_f32, float)
 LBS_BACKWARD(lbs_backward_f64, double)
 LBS_BACKWARD_FEW(lbs_backward_few_f32, float)
 LBS_BACKWARD_FEW(lbs_backward_few_f64, double)
-DQS_FORWARD(dqs_forward_f32, float, 0)
-DQS_FORWARD(dqs_forward_f64, double, 0)
-DQS_FORWARD(dqs_forward_rigid_f32, float, 1)
-DQS_FORWARD(dqs_forward_rigid_f64, double, 1)
-DQS_FORWARD_FEW(dqs_forward_few_f32, float)
-DQS_FORWARD_FEW(dqs_forward_few_f64, double)
+DQS_FORWARD(dqs_forward_f32, float, 0, store_tiles_f32)
+DQS_FORWARD(dqs_forward_f64, double, 0, store_tiles_f64)
+DQS_FORWARD(dqs_forward_rigid_f32, float, 1, store_tiles_f32)
+DQS_FORWARD(dqs_forward_rigid_f64, double, 1, store_tiles_f64)
+DQS_FORWARD_FEW(dqs_forward_few_f32, float, 0)
+DQS_FORWARD_FEW(dqs_forward_few_f64, double, 0)
+DQS_FORWARD_FEW(dqs_forward_few_rigid_scalar_f32, float, 1)
+#if defined(__AVX2__) && defined(__FMA__)
+/* float32, rigid bones, few poses: each joint's real part and dual quaternion interleaved in one
+ * 8-float row, so an influence is one 256-bit load and one fused multiply-add (the scalar form
+ * is bound by its eight loads). */
+void dqs_forward_few_rigid_f32(int64_t V, int64_t K, int64_t J, int64_t B, const float *rest,
+                               const float *weights, const int64_t *indices,
+                               const int64_t *pivots, int running, const float *real,
+                               const float *dual, float eps, float *out, int threads)
+{
+    float *table = (float *)malloc(sizeof(float) * (size_t)(8 * J + 8));
+    if (!table) { /* no memory for the table: the scalar form needs none */
+        dqs_forward_few_rigid_scalar_f32(V, K, J, B, rest, weights, indices, pivots, running,
+                                         real, dual, eps, out, threads);
+        return;
+    }
+    for (int64_t b = 0; b < B; ++b) {
+        for (int64_t j = 0; j < J; ++j)
+            for (int c = 0; c < 4; ++c) {
+                table[8 * j + c] = real[(b * J + j) * 4 + c];
+                table[8 * j + 4 + c] = dual[(b * J + j) * 4 + c];
+            }
+        float *ob = out + b * V * 3;
+#pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
+        for (int64_t v = 0; v < V; ++v) {
+            float x = rest[3 * v], y = rest[3 * v + 1], z = rest[3 * v + 2];
+            __m256 q = _mm256_setzero_ps();
+            __m128 pivot = running ? _mm_setzero_ps() : _mm_loadu_ps(table + 8 * pivots[v]);
+            for (int64_t k = 0; k < K; ++k) {
+                float w = weights[v * K + k];
+                if (w == 0) continue;
+                __m256 rg = _mm256_loadu_ps(table + 8 * indices[v * K + k]);
+                __m128 ref = running ? _mm256_castps256_ps128(q) : pivot;
+                __m128 d = _mm_mul_ps(ref, _mm256_castps256_ps128(rg));
+                d = _mm_add_ps(d, _mm_movehl_ps(d, d));
+                d = _mm_add_ss(d, _mm_movehdup_ps(d));
+                float sw = _mm_cvtss_f32(d) < 0 ? -w : w;
+                q = _mm256_fmadd_ps(_mm256_set1_ps(sw), rg, q);
+            }
+            float c[8];
+            _mm256_storeu_ps(c, q);
+            float a0 = c[0], dx = c[1], dy = c[2], dz = c[3];
+            float ae = c[4], ex = c[5], ey = c[6], ez = c[7];
+            float n2 = a0 * a0 + dx * dx + dy * dy + dz * dz;
+            float scale = 2 / (n2 > eps ? n2 : eps);
+            float ux = dy * z - dz * y + a0 * x + ex;
+            float uy = dz * x - dx * z + a0 * y + ey;
+            float uz = dx * y - dy * x + a0 * z + ez;
+            ob[3 * v] = x + scale * (dy * uz - dz * uy + a0 * ex - ae * dx);
+            ob[3 * v + 1] = y + scale * (dz * ux - dx * uz + a0 * ey - ae * dy);
+            ob[3 * v + 2] = z + scale * (dx * uy - dy * ux + a0 * ez - ae * dz);
+        }
+    }
+    free(table);
+}
+#else
+DQS_FORWARD_FEW(dqs_forward_few_rigid_f32, float, 1)
+#endif
+DQS_FORWARD_FEW(dqs_forward_few_rigid_f64, double, 1)
 
 /* Per-bone terms of the blender rule (torchskin.functional.dqs._bone_terms without bind frames):
  * R the polar rotation of the 3x3 block A (scaled Newton, as rotation.polar_decomposition; a

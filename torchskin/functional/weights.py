@@ -16,6 +16,7 @@ from ..errors import DTypeError, ShapeError, WeightsError
 __all__ = [
     "normalize_weights",
     "dense_to_sparse",
+    "nonzero_influences",
     "sparse_to_dense",
     "prune_weights",
     "PruneReport",
@@ -172,6 +173,30 @@ def dense_to_sparse(
     k = min(k, weights.shape[-1])
     values, indices = torch.topk(weights, k, dim=-1)
     return indices, values
+
+
+def nonzero_influences(weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The non-zero weights of each vertex in ascending joint order, as a sparse form.
+
+    Unlike :func:`dense_to_sparse` the order is the dense storage order, so every rule that
+    depends on it (DQS's ``first`` and ``running`` pivots) gives the same result on both forms.
+
+    Args:
+        weights: ``(V, J)`` dense weights.
+
+    Returns:
+        ``(indices, values)``: ``(V, K)`` long and ``(V, K)``, ``K`` the largest number of
+        non-zero weights of any vertex (at least 1); shorter rows are padded with joint 0 at
+        weight 0, which adds nothing.
+    """
+    check_float("weights", weights)
+    check_shape("weights", weights, ("V", "J"))
+    nonzero = weights != 0
+    k = max(int(nonzero.sum(-1).max()) if weights.numel() else 1, 1)
+    order = torch.argsort((~nonzero).to(torch.int8), dim=-1, stable=True)[:, :k]
+    values = weights.gather(-1, order)
+    indices = torch.where(values != 0, order, torch.zeros_like(order))
+    return indices.contiguous(), values.contiguous()
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ from ..functional.dqs import (
     blended_skinning,
     dual_quaternion_skinning,
 )
-from ..functional.weights import check_weights
+from ..functional.weights import check_weights, nonzero_influences
 from ._common import _as_float_tensor
 
 __all__ = ["DualQuaternionSkinning", "LinearDualQuaternionMix"]
@@ -66,21 +66,27 @@ class DualQuaternionSkinning(nn.Module):
         _check_option("non-rigid rule", nonrigid, NONRIGID_RULES)
         self.pivot = pivot
         self.nonrigid = nonrigid
+        rest_vertices, weights = rest_vertices.contiguous(), weights.contiguous()
         self.register_buffer("rest_vertices", rest_vertices)
         self.register_buffer("weights", weights)
         self.register_buffer(
-            "indices", None if indices is None else torch.as_tensor(indices).long()
+            "indices", None if indices is None else torch.as_tensor(indices).long().contiguous()
         )
         self.register_buffer(
             "bind_matrices",
             None if bind_matrices is None else _as_float_tensor(bind_matrices, weights.dtype),
         )
-        # Fixed rest data: the pivot joints and the index range are found once, for the kernel.
-        full = self.indices
-        if full is None:  # dense weights: every joint is an influence
-            full = torch.arange(weights.shape[-1]).expand(weights.shape)
-        self.register_buffer("kernel_indices", full.contiguous())
-        pivots = None if pivot == "running" else _pivot_joints(weights, full, pivot)
+        # Fixed rest data: the influences (dense weights: their non-zero entries in joint order,
+        # which keeps every pivot rule), the pivot joints and the index range, for the kernel.
+        if self.indices is None:
+            self.num_joints = weights.shape[-1]
+            full, values = nonzero_influences(weights)
+        else:
+            self.num_joints = None
+            full, values = self.indices, weights
+        self.register_buffer("kernel_indices", full)
+        self.register_buffer("kernel_weights", values)
+        pivots = None if pivot == "running" else _pivot_joints(values, full, pivot)
         self.register_buffer("pivot_joints", pivots)
         self.max_joint_index = int(full.max()) if full.numel() else -1
 
@@ -92,6 +98,8 @@ class DualQuaternionSkinning(nn.Module):
             return None
         joints = check_shape("transforms", transforms, ("...", "J", 4, 4))["J"]
         check_same_float(rest_vertices=self.rest_vertices, transforms=transforms)
+        if self.num_joints is not None and joints != self.num_joints:
+            return None  # dense weights with another J: the functional names the problem
         if joints <= self.max_joint_index:
             raise WeightsError(
                 f"joint indices need at least {self.max_joint_index + 1} transforms, got J={joints}"
@@ -101,7 +109,7 @@ class DualQuaternionSkinning(nn.Module):
         flat = transforms.reshape((-1, joints, 4, 4))
         posed = _kernels.dqs_forward(
             self.rest_vertices,
-            self.weights,
+            self.kernel_weights,
             self.kernel_indices,
             self.pivot_joints,
             flat,

@@ -7,7 +7,7 @@ from torch import nn
 
 from .. import _kernels, _precision
 from .._utils import check_finite, check_same_float, check_shape, checks_enabled
-from ..errors import WeightsError
+from ..errors import DTypeError, ShapeError, ValueCheckError, WeightsError
 from ..functional.lbs import (
     compact_coefficients,
     compact_skinning,
@@ -15,7 +15,7 @@ from ..functional.lbs import (
     linear_blend_skinning,
     skinning_matrix,
 )
-from ..functional.weights import check_weights
+from ..functional.weights import check_weights, nonzero_influences
 from ._common import _as_float_tensor
 
 __all__ = ["LinearBlendSkinning", "GeneralLinearSkinning"]
@@ -61,19 +61,26 @@ class LinearBlendSkinning(nn.Module):
         check_weights(weights, indices)
         if checks_enabled():
             check_finite("rest_vertices", rest_vertices)
+        # Contiguous once here: the kernels would otherwise copy a strided buffer every call.
+        rest_vertices, weights = rest_vertices.contiguous(), weights.contiguous()
         self.register_buffer("rest_vertices", rest_vertices)
         if indices is not None:
-            self.register_buffer("indices", torch.as_tensor(indices).long())
+            self.register_buffer("indices", torch.as_tensor(indices).long().contiguous())
             self.num_joints = None
-            self.max_joint_index = int(self.indices.max()) if self.indices.numel() else -1
         else:
             self.indices = None
             self.num_joints = weights.shape[-1]
         self.learnable_weights = learnable_weights
         compact = (None, None)
-        if indices is not None and not learnable_weights:
-            # Fixed sparse rest data: the compact matrix is built once, each call is one product.
-            compact = compact_coefficients(rest_vertices, weights, self.indices)
+        sparse = (None, None)
+        if not learnable_weights:
+            # Fixed rest data: the influences (dense weights: their non-zero entries, in joint
+            # order) and the compact matrix are built once; each call is one product.
+            sparse = (self.indices, weights) if indices is not None else nonzero_influences(weights)
+            compact = compact_coefficients(rest_vertices, sparse[1], sparse[0])
+            self.max_joint_index = int(sparse[0].max()) if sparse[0].numel() else -1
+        self.register_buffer("kernel_indices", sparse[0])
+        self.register_buffer("kernel_weights", sparse[1])
         self.register_buffer("compact_values", compact[0])
         self.register_buffer("compact_columns", compact[1])
         if learnable_weights:
@@ -95,28 +102,82 @@ class LinearBlendSkinning(nn.Module):
         masked = self.weight_logits.masked_fill(~self.support, float("-inf"))
         return torch.softmax(masked, dim=-1)
 
-    def forward(self, transforms: torch.Tensor) -> torch.Tensor:
-        """Posed vertices ``(..., V, 3)`` for skinning transforms ``(..., J, 4, 4)``."""
-        # float16/bfloat16 or autocast: the functional applies the precision policy.
-        if self.compact_values is not None and not _precision.needs_upcast(
-            self.rest_vertices, transforms
-        ):
-            if _kernels.available(self.rest_vertices, transforms):
-                # Fixed rest data was checked at construction: only the transforms are checked.
-                joints = check_shape("transforms", transforms, ("...", "J", 4, 4))["J"]
-                check_same_float(rest_vertices=self.rest_vertices, transforms=transforms)
-                if joints <= self.max_joint_index:
-                    raise WeightsError(
-                        f"joint indices need at least {self.max_joint_index + 1} transforms, "
-                        f"got J={joints}"
-                    )
-                flat = transforms.reshape((-1, joints, 4, 4))
-                posed = _kernels.lbs_forward(
-                    self.rest_vertices, self.fixed_weights, self.indices, flat
-                )
-                return posed.reshape(transforms.shape[:-3] + self.rest_vertices.shape)
+    def forward(self, transforms: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+        """Posed vertices ``(..., V, 3)`` for skinning transforms ``(..., J, 4, 4)``.
+
+        ``out``: an optional ``(..., V, 3)`` tensor to write the result into and return, e.g.
+        one buffer reused over the frames of an animation (a fresh 100 MB output costs about as
+        much in page faults as the skinning). Not differentiable: ``out`` is refused while
+        autograd records.
+        """
+        if out is not None:
+            return self._forward_into(transforms, out)
+        posed = self._kernel_forward(transforms)
+        if posed is not None:
+            return posed
+        if self._fixed_path(transforms):
             return compact_skinning(self.compact_values, self.compact_columns, transforms)
         return linear_blend_skinning(self.rest_vertices, self.weights, transforms, self.indices)
+
+    def _fixed_path(self, transforms: torch.Tensor) -> bool:
+        """Fixed weights, the layer's own J (dense weights with another J go to the functional,
+        which names the problem) and no float16/bfloat16 or autocast (the functional applies the
+        precision policy)."""
+        same_joints = self.num_joints is None or (
+            transforms.dim() >= 3 and transforms.shape[-3] == self.num_joints
+        )
+        return (
+            self.compact_values is not None
+            and same_joints
+            and not _precision.needs_upcast(self.rest_vertices, transforms)
+        )
+
+    def _kernel_forward(
+        self, transforms: torch.Tensor, out: torch.Tensor | None = None
+    ) -> torch.Tensor | None:
+        """The fused kernel's result (into a contiguous ``out`` if given), or None."""
+        extra = () if out is None else (out,)
+        if not self._fixed_path(transforms):
+            return None
+        if not _kernels.available(self.rest_vertices, transforms, *extra):
+            return None
+        # Fixed rest data was checked at construction: only the transforms are checked.
+        joints = check_shape("transforms", transforms, ("...", "J", 4, 4))["J"]
+        check_same_float(rest_vertices=self.rest_vertices, transforms=transforms)
+        if joints <= self.max_joint_index:
+            raise WeightsError(
+                f"joint indices need at least {self.max_joint_index + 1} transforms, got J={joints}"
+            )
+        flat = transforms.reshape((-1, joints, 4, 4))
+        target = None if out is None else out.view(flat.shape[0], -1, 3)
+        posed = _kernels.lbs_forward(
+            self.rest_vertices, self.kernel_weights, self.kernel_indices, flat, out=target
+        )
+        return posed.reshape(transforms.shape[:-3] + self.rest_vertices.shape)
+
+    def _forward_into(self, transforms: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+        if not isinstance(out, torch.Tensor):
+            raise ShapeError(f"`out` must be a torch.Tensor, got {type(out).__name__}")
+        if _kernels.wants_grad(transforms, self.rest_vertices, self.weights):
+            raise ValueCheckError(
+                "`out=` does not support autograd: call the layer without it when gradients "
+                "are needed, or under torch.no_grad()"
+            )
+        check_shape("transforms", transforms, ("...", "J", 4, 4))
+        expected = tuple(transforms.shape[:-3]) + tuple(self.rest_vertices.shape)
+        if tuple(out.shape) != expected:
+            raise ShapeError(
+                f"`out` must have shape {expected} (the transforms' batch dims, V, 3), "
+                f"got {tuple(out.shape)}"
+            )
+        if out.dtype != self.rest_vertices.dtype or out.device != self.rest_vertices.device:
+            raise DTypeError(
+                f"`out` must be {self.rest_vertices.dtype} on {self.rest_vertices.device}, "
+                f"got {out.dtype} on {out.device}"
+            )
+        if out.is_contiguous() and self._kernel_forward(transforms, out) is not None:
+            return out
+        return out.copy_(self.forward(transforms))
 
 
 class GeneralLinearSkinning(nn.Module):
