@@ -5,14 +5,19 @@ Sections (float32, CPU, ``--threads`` torch threads, OpenBLAS pinned to 1 thread
 - ``bandwidth``: a STREAM-like copy of 256 MiB, measured in this run (the output-write bound);
 - ``lbs``: SMPL size (6890 x 24) and 100k x 64, 4 influences, B = 1, 16, 128: smplx's skinning
   step, libigl's ``lbs_matrix`` as scipy CSR and torch CSR (the best peer of
-  shared/notes/performance.md), our layer (fused kernel) and our PyTorch path (kernels off);
+  shared/notes/performance.md), our layer (fused kernel; fresh output, and ``out=`` a reused
+  buffer) and our PyTorch path (kernels off);
 - ``dqs``: our DQS layer (fused kernel) and its PyTorch path, with the DQS/LBS time ratio;
 - ``backward``: gradients for transforms and weights through our LBS (learnable weights off:
   the weights are a leaf tensor), fused and PyTorch, as a ratio to the forward;
 - ``fk``: forward kinematics of 1024 poses of the 24-joint SMPL tree, ours against smplx's
   ``batch_rigid_transform`` (when smplx is installed);
+- ``hrbf``: HRBF value + gradient (float32) at the sizes of shared/notes/performance.md, the
+  fused kernel against the eager matrix form, in G (point, centre) pairs/s;
 - ``implicit``: implicit skinning of a 20-bone tube at about 7k and 30k vertices, bent at every
-  joint: field fit time, then LBS, DQS and implicit (from DQS) per frame in one run.
+  joint: field fit time, then LBS, DQS and implicit (from DQS) per frame in one run;
+- ``memory``: the peak resident growth of one forward at 100k x 64, B = 64, beyond its output,
+  for our paths and the smplx-style per-influence peer, each in a fresh process.
 
 Timing: every variant of one configuration round-robin (``experiments/_bench.py``), warm-up,
 medians; each variant is first checked against a float64 reference. Mvp/s = 1e6 vertex-poses per
@@ -57,7 +62,7 @@ SMPL_PARENTS = [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--sections", default="bandwidth,lbs,dqs,backward,fk,implicit")
+    p.add_argument("--sections", default="bandwidth,lbs,dqs,backward,fk,hrbf,implicit,memory")
     p.add_argument("--sizes", default="smpl,large")
     p.add_argument("--poses", default="1,16,128")
     p.add_argument("--threads", type=int, default=2)
@@ -114,7 +119,12 @@ def _variants(rig: dict, sections: set[str]) -> dict:
     """The timed closures of one LBS/DQS configuration."""
     verts, w, idx, dense, T = (rig[k] for k in ("verts", "weights", "indices", "dense", "T"))
     layer = LinearBlendSkinning(verts, w, idx)
-    fns: dict = {"ours_lbs": lambda: layer(T), "ours_lbs_torch": _torch_path(lambda: layer(T))}
+    buffer = torch.empty(T.shape[0], verts.shape[0], 3)  # reused output: no page faults
+    fns: dict = {
+        "ours_lbs": lambda: layer(T),
+        "ours_lbs_out": lambda: layer(T, out=buffer),
+        "ours_lbs_torch": _torch_path(lambda: layer(T)),
+    }
     fns["smplx_style"] = lambda: smplx_style(verts, dense, T)
     if igl is not None:
         m64 = igl.lbs_matrix(verts.double().numpy(), dense.double().numpy())
@@ -157,6 +167,7 @@ def lbs_and_dqs(args: argparse.Namespace, sections: set[str]) -> list[dict]:
             if best_peer:
                 row["best_peer"] = best_peer
                 row["lbs_vs_best_peer"] = peers[best_peer] / medians["ours_lbs"]
+                row["lbs_out_vs_best_peer"] = peers[best_peer] / medians["ours_lbs_out"]
             if "ours_dqs" in medians:
                 row["dqs_over_lbs"] = medians["ours_dqs"] / medians["ours_lbs"]
             rows.append(row)
@@ -164,7 +175,8 @@ def lbs_and_dqs(args: argparse.Namespace, sections: set[str]) -> list[dict]:
             print(f"{size} B={poses}: Mvp/s {text}")
             if best_peer:
                 print(
-                    f"    best peer {best_peer}: ours_lbs {row['lbs_vs_best_peer']:.2f}x as fast; "
+                    f"    best peer {best_peer}: ours_lbs {row['lbs_vs_best_peer']:.2f}x as fast "
+                    f"(into a reused buffer {row['lbs_out_vs_best_peer']:.2f}x); "
                     f"one call {medians['ours_lbs'] * 1e6:.0f} us"
                 )
             if "dqs_over_lbs" in row:
@@ -293,6 +305,100 @@ def implicit(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
+# HRBF sizes of shared/notes/performance.md section 6: (centres, query points).
+_HRBF_SIZES = ((100, 6890), (500, 6890), (500, 30000), (2000, 30000))
+
+
+def hrbf(args: argparse.Namespace) -> list[dict]:
+    """HRBF value + gradient (float32): the fused kernel and the eager matrix form, G pairs/s."""
+    from torchskin.implicit import HRBF, hrbf_evaluate
+
+    rows = []
+    sizes = ((100, 689), (500, 3000)) if args.quick else _HRBF_SIZES
+    for centres, count in sizes:
+        g = torch.Generator().manual_seed(centres)
+        hrbf_ = HRBF(
+            torch.rand(centres, 3, generator=g),
+            torch.randn(centres, generator=g),
+            torch.randn(centres, 3, generator=g),
+            torch.randn(4, generator=g),
+        )
+        points = torch.rand(count, 3, generator=g) * 1.2 - 0.1
+        fns = {
+            "ours_kernel": lambda p=points, h=hrbf_: hrbf_evaluate(p, h),
+            "ours_torch": _torch_path(lambda p=points, h=hrbf_: hrbf_evaluate(p, h)),
+        }
+        with torch.no_grad():
+            value = fns["ours_kernel"]()[0].double()
+            ref = hrbf_evaluate(points.double(), HRBF(*(t.double() for t in hrbf_)))[0]
+            error = float((value - ref).abs().max() / ref.abs().max())
+            medians = _median_table(fns, args)
+        pairs = centres * count
+        row = {"centres": centres, "points": count, "median_s": medians, "max_rel_error": error}
+        row["gpairs"] = {n: pairs / t / 1e9 for n, t in medians.items()}
+        rows.append(row)
+        text = ", ".join(f"{n} {v:.2f}" for n, v in row["gpairs"].items())
+        print(f"HRBF {centres} centres x {count} points: G pairs/s {text} (rel. error {error:.1e})")
+    return rows
+
+
+# Variants of the memory section: the layers' paths and the smplx-style per-influence peer.
+_MEMORY_VARIANTS = ("ours_lbs", "ours_lbs_torch", "ours_dqs", "ours_dqs_torch", "smplx_style")
+
+
+def _memory_child(variant: str, count: int, joints: int, poses: int) -> dict:
+    """Peak resident growth of one forward call in this (fresh) process, in bytes."""
+    import resource
+
+    rig = make_rig(count, joints, poses, 4, seed=poses + joints)
+    verts, w, idx, dense, T = (rig[k] for k in ("verts", "weights", "indices", "dense", "T"))
+    lbs, dqs = LinearBlendSkinning(verts, w, idx), DualQuaternionSkinning(verts, w, idx)
+    fns = {
+        "ours_lbs": lambda: lbs(T),
+        "ours_lbs_torch": _torch_path(lambda: lbs(T)),
+        "ours_dqs": lambda: dqs(T),
+        "ours_dqs_torch": _torch_path(lambda: dqs(T)),
+        "smplx_style": lambda: smplx_style(verts, dense, T),
+    }
+    small = make_rig(64, joints, 2, 4, seed=0)  # warm up the code paths on a tiny rig
+    LinearBlendSkinning(small["verts"], small["weights"], small["indices"])(small["T"])
+    with torch.no_grad():
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        out = fns[variant]()
+        after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    output = out.numel() * out.element_size()
+    return {"peak_growth": after - before, "output": output}
+
+
+def memory(args: argparse.Namespace) -> list[dict]:
+    """Peak extra memory of one forward beyond its output, each variant in a fresh process."""
+    import subprocess
+
+    count, joints = SIZES["large"]
+    poses = 8 if args.quick else 64
+    rows = []
+    for variant in _MEMORY_VARIANTS:
+        code = (
+            f"import sys, json; sys.path.insert(0, {_HERE!r}); import bench; "
+            f"print(json.dumps(bench._memory_child({variant!r}, {count}, {joints}, {poses})))"
+        )
+        done = subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, timeout=600
+        )
+        if done.returncode != 0:
+            raise RuntimeError(f"memory child {variant} failed: {done.stderr[-2000:]}")
+        row = json.loads(done.stdout.strip().splitlines()[-1])
+        row.update(variant=variant, V=count, J=joints, B=poses)
+        row["extra_over_output"] = max(row["peak_growth"] - row["output"], 0) / row["output"]
+        rows.append(row)
+        print(
+            f"{variant} {count}x{joints} B={poses}: peak growth {row['peak_growth'] / 2**20:.0f} "
+            f"MiB for a {row['output'] / 2**20:.0f} MiB output; extra / output "
+            f"{row['extra_over_output']:.2f}"
+        )
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     threads = pin_threads(args.threads, blas_threads=1)
@@ -319,6 +425,12 @@ def main(argv: list[str] | None = None) -> int:
     if "implicit" in sections:
         print("\n## implicit skinning")
         report["implicit"] = implicit(args)
+    if "hrbf" in sections:
+        print("\n## HRBF evaluation (value + gradient)")
+        report["hrbf"] = hrbf(args)
+    if "memory" in sections:
+        print("\n## memory (peak resident growth of one forward, fresh process per variant)")
+        report["memory"] = memory(args)
     meta["wall_s"] = time.perf_counter() - start
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)

@@ -74,6 +74,9 @@ _PARALLEL_MIN_WORK = 1 << 16
 # Below this many poses the forward blends each vertex's 3x4 matrix first (pose-major layout);
 # from it on it vectorises across poses.
 _FEW_POSES = 4
+# The HRBF loop (implicit_body.h) runs over blocks of this many centres (CENTRE_BLOCK there);
+# tables are padded to a multiple with zero coefficients.
+CENTRE_BLOCK = 16
 # Bones whose 3x3 differs from its polar rotation by at most this many ulps count as rigid.
 _RIGID_ROUNDING = 16
 
@@ -541,8 +544,10 @@ def hrbf_forward(
     ``points (F, M, 3)``; centres ``(F, N, 3)``, ``alpha (F, N)``, ``beta (F, N, 3)``, ``poly
     (F, 4)``. Explicit differences (exact near centres); no autograd."""
     fields, count = points.shape[:2]
-    centres = centers.shape[1]
-    soa = torch.cat([centers, alpha.unsqueeze(-1), beta], dim=-1).transpose(1, 2).contiguous()
+    soa = torch.cat([centers, alpha.unsqueeze(-1), beta], dim=-1)
+    pad = -soa.shape[1] % CENTRE_BLOCK  # zero coefficients add exactly 0
+    soa = torch.cat([soa, soa.new_zeros(fields, pad, 7)], dim=1).transpose(1, 2).contiguous()
+    centres = soa.shape[2]
     points, poly = points.contiguous(), poly.contiguous()
     value = torch.empty((fields, count), dtype=points.dtype)
     grad = torch.empty((fields, count, 3), dtype=points.dtype)

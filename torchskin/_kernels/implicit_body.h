@@ -48,6 +48,17 @@ static inline REAL SFX(hrbf_point)(const SFX(Field) *fd, int64_t k, const REAL q
     return th + pl[0] + pl[1] * x + pl[2] * y + pl[3] * z;
 }
 
+/* HRBF values (F, M) and gradients (F, M, 3) of F fields at their own points (F, M, 3), for
+ * torchskin.implicit.hrbf.hrbf_evaluate (centres as soa (F, 7, N), N padded as above). */
+void SFX(hrbf_eval)(int64_t F, int64_t M, int64_t N, const REAL *points, const REAL *soa,
+                    const REAL *poly, REAL tiny, REAL *value, REAL *grad, int threads)
+{
+    SFX(Field) fd = {F, N, 1, NULL, NULL, NULL, soa, poly, NULL, tiny, tiny};
+#pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
+    for (int64_t fm = 0; fm < F * M; ++fm)
+        value[fm] = SFX(hrbf_point)(&fd, fm / M, points + 3 * fm, grad + 3 * fm);
+}
+
 /* fields.py, SkinningField._grid_pairs: trilinear [h, grad h] on field k's grid. */
 static inline REAL SFX(grid_point)(const SFX(Field) *fd, int64_t k, const REAL q[3], REAL g[3])
 {

@@ -655,43 +655,6 @@ void NAME(int64_t B, int64_t J, const int64_t *parents, const REAL *local, REAL 
 FK_FORWARD(fk_forward_f32, float)
 FK_FORWARD(fk_forward_f64, double)
 
-/* HRBF value and gradient, phi(r) = r^3 (torchskin.implicit.hrbf): for each of F fields and its
- * M query points x, with d = x - c_j, r = max(|d|, sqrt(tiny)):
- *   h = sum_j r (alpha_j r^2 + 3 beta_j . d) + a0 + a . x,
- *   grad h = sum_j [3 (alpha_j r + (beta_j . d) / r) d + 3 r beta_j] + a.
- * points (F, M, 3); centres as structure of arrays soa (F, 7, N): cx, cy, cz, alpha, bx, by, bz;
- * poly (F, 4); value (F, M); grad (F, M, 3). Vectorised over the centres. */
-#define HRBF_EVAL(NAME, REAL, SQRT)                                                                     \
-void NAME(int64_t F, int64_t M, int64_t N, const REAL *points, const REAL *soa, const REAL *poly, \
-          REAL tiny, REAL *value, REAL *grad, int threads)                                         \
-{                                                                                                 \
-    _Pragma("omp parallel for schedule(static) num_threads(threads) if(threads > 1)")            \
-    for (int64_t fm = 0; fm < F * M; ++fm) {                                                      \
-        int64_t f = fm / M;                                                                       \
-        const REAL *s = soa + f * 7 * N, *pl = poly + 4 * f;                                      \
-        const REAL *cx = s, *cy = s + N, *cz = s + 2 * N, *al = s + 3 * N;                        \
-        const REAL *bx = s + 4 * N, *by = s + 5 * N, *bz = s + 6 * N;                             \
-        REAL x = points[3 * fm], y = points[3 * fm + 1], z = points[3 * fm + 2];                  \
-        REAL h = 0, gx = 0, gy = 0, gz = 0;                                                       \
-        _Pragma("omp simd reduction(+:h,gx,gy,gz)")                                               \
-        for (int64_t j = 0; j < N; ++j) {                                                         \
-            REAL dx = x - cx[j], dy = y - cy[j], dz = z - cz[j];                                  \
-            REAL r2 = dx * dx + dy * dy + dz * dz;                                                \
-            r2 = r2 > tiny ? r2 : tiny;                                                           \
-            REAL r = SQRT(r2);                                                                    \
-            REAL bd = bx[j] * dx + by[j] * dy + bz[j] * dz;                                       \
-            h += r * (r2 * al[j] + 3 * bd);                                                       \
-            REAL w = 3 * (r * al[j] + bd / r), r3 = 3 * r;                                        \
-            gx += w * dx + r3 * bx[j]; gy += w * dy + r3 * by[j]; gz += w * dz + r3 * bz[j];      \
-        }                                                                                         \
-        value[fm] = h + pl[0] + pl[1] * x + pl[2] * y + pl[3] * z;                                \
-        grad[3 * fm] = gx + pl[1]; grad[3 * fm + 1] = gy + pl[2]; grad[3 * fm + 2] = gz + pl[3];  \
-    }                                                                                             \
-}
-
-HRBF_EVAL(hrbf_eval_f32, float, sqrtf)
-HRBF_EVAL(hrbf_eval_f64, double, sqrt)
-
 /* Ask for transparent huge pages on the 2 MiB-aligned interior of a large, fresh output buffer:
  * first-touch page faults of a 100 MB output otherwise cost as much as the skinning itself. A
  * no-op where the kernel refuses (THP off) or the platform has no madvise. */

@@ -24,8 +24,6 @@ from .compose import operator_code
 __all__ = ["FusedField", "fused_field", "field_tables"]
 
 _MAX = operator_code("max")
-# The HRBF loop of implicit_body.h runs in blocks of this many centres (CENTRE_BLOCK).
-_CENTRE_BLOCK = 16
 
 
 def field_tables(field, dtype: torch.dtype) -> dict:  # noqa: ANN001 - SkinningField
@@ -60,7 +58,7 @@ def field_tables(field, dtype: torch.dtype) -> dict:  # noqa: ANN001 - SkinningF
         dim=1,
     ).contiguous()
     soa = torch.cat([cast("centers"), cast("alpha")[..., None], cast("beta")], dim=-1)
-    pad = -soa.shape[1] % _CENTRE_BLOCK  # zero coefficients add exactly 0
+    pad = -soa.shape[1] % _kernels.CENTRE_BLOCK  # zero coefficients add exactly 0
     soa = torch.cat([soa, soa.new_zeros(soa.shape[0], pad, 7)], dim=1)
     grids = cast("grid_values")
     if grids.shape[0] == 0:
