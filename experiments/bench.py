@@ -346,10 +346,18 @@ def hrbf(args: argparse.Namespace) -> list[dict]:
 _MEMORY_VARIANTS = ("ours_lbs", "ours_lbs_torch", "ours_dqs", "ours_dqs_torch", "smplx_style")
 
 
-def _memory_child(variant: str, count: int, joints: int, poses: int) -> dict:
-    """Peak resident growth of one forward call in this (fresh) process, in bytes."""
-    import resource
+def _status_kib(field: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    raise RuntimeError(f"/proc/self/status has no {field}")
 
+
+def _memory_child(variant: str, count: int, joints: int, poses: int) -> dict:
+    """Peak resident growth of one forward call in this (fresh) process, in bytes: the
+    high-water mark is reset just before the call (Linux ``clear_refs`` 5), so setup does not
+    mask it."""
     rig = make_rig(count, joints, poses, 4, seed=poses + joints)
     verts, w, idx, dense, T = (rig[k] for k in ("verts", "weights", "indices", "dense", "T"))
     lbs, dqs = LinearBlendSkinning(verts, w, idx), DualQuaternionSkinning(verts, w, idx)
@@ -363,9 +371,11 @@ def _memory_child(variant: str, count: int, joints: int, poses: int) -> dict:
     small = make_rig(64, joints, 2, 4, seed=0)  # warm up the code paths on a tiny rig
     LinearBlendSkinning(small["verts"], small["weights"], small["indices"])(small["T"])
     with torch.no_grad():
-        before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")  # reset the peak resident size to the current one
+        before = _status_kib("VmRSS") * 1024
         out = fns[variant]()
-        after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        after = _status_kib("VmHWM") * 1024
     output = out.numel() * out.element_size()
     return {"peak_growth": after - before, "output": output}
 

@@ -63,7 +63,7 @@ def test_lbs_kernel_keeps_batch_dims(generator) -> None:
     assert_close(single, reference[0, 0])
 
 
-@pytest.mark.parametrize("poses", [1, 5, 40])
+@pytest.mark.parametrize("poses", [1, 5, 16, 40])
 def test_lbs_kernel_gradients_match_torch_path(poses: int, dtype: torch.dtype, generator) -> None:
     verts, weights, indices = _rig(97, 6, 4, dtype, generator)
     transforms = _affine(poses, 6, dtype, generator)

@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ._chunks import pose_step
 from .errors import TorchskinError
 from .functional.bones import (
     Bones,
@@ -60,8 +61,6 @@ __all__ = [
 ENDPOINTS = ("projection", "harmonic")
 BLENDS = ("linear", "dual_quaternion")
 _CACHE_VERSION = "1"
-# Elements of the largest per-influence intermediate one chunk of poses may hold.
-_ELEMENT_BUDGET = 1 << 22
 
 
 def rest_skeleton(character) -> tuple[torch.Tensor, torch.Tensor]:  # noqa: ANN001 - Character
@@ -174,7 +173,7 @@ def prepare_spline(character, dtype=torch.float32, device=None, options=None) ->
 
 
 def _chunked(fn, transforms: torch.Tensor, per_pose: int) -> torch.Tensor:  # noqa: ANN001
-    step = max(1, _ELEMENT_BUDGET // max(1, per_pose))
+    step = pose_step(per_pose)
     return torch.cat([fn(start, start + step) for start in range(0, transforms.shape[0], step)])
 
 

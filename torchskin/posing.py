@@ -61,6 +61,7 @@ from typing import NamedTuple
 import torch
 
 from . import deformer_methods as _deformers
+from ._chunks import pose_step
 from .errors import ClipError, SkeletonError, TorchskinError, ValueCheckError
 from .examples import FIT_MODELS, fitted_skinning, prepare_fitted
 from .functional.differential import (
@@ -94,8 +95,6 @@ SkinningMethod = Callable[..., torch.Tensor]
 # Relative tolerance of the rigidity and uniform-scale checks (float32 files carry ~1e-6 noise).
 _RIGID_TOLERANCE = 1e-5
 _SCALE_TOLERANCE = 1e-3
-# Elements of the largest per-influence intermediate one sub-chunk of poses may hold.
-_ELEMENT_BUDGET = 1 << 23
 
 
 def _dqs(  # noqa: ANN202 - registry signature
@@ -146,10 +145,6 @@ def _dqs_lbs_mix(  # noqa: ANN202 - registry signature
     return blended_skinning(
         rest, weights, transforms, mix, indices, pivot, nonrigid, bind_matrices
     )
-
-
-def _pose_step(per_pose: int) -> int:
-    return max(1, _ELEMENT_BUDGET // max(1, per_pose))
 
 
 def _joint_label(names: Sequence[str] | None, joint: int) -> str:
@@ -211,7 +206,7 @@ def _similarity_split(
 
 def _intrinsic_blend(blend, method, rest, weights, indices, transforms, joint_names, times):  # noqa: ANN001, ANN202
     rigid, scale = _similarity_split(transforms, weights, indices, method, joint_names, times)
-    step = _pose_step(weights.numel() * 16)
+    step = pose_step(weights.numel() * 16)
     posed = torch.cat(
         [
             blend(rest[start : start + step], rigid[start : start + step])
@@ -431,7 +426,7 @@ def _differential(  # noqa: ANN202 - registry signature
         root_share = cumulative_weights(w, local_parents, local_indices)
         root_share = root_share * (local_parents < 0).to(device=device, dtype=dtype)
         scale = root_share @ pose.root_scale[:, joints].to(device=device, dtype=dtype).unsqueeze(-1)
-        step = _pose_step(w.shape[0] * count * 16)
+        step = pose_step(w.shape[0] * count * 16)
         for start in range(0, rest.shape[0], step):
             part = slice(start, start + step)
             blended = differential_blending_skinning(

@@ -68,6 +68,17 @@ static inline int store_tiles_f32(const float *acc, int64_t rows, int64_t nb, fl
             transpose16_store(acc + r0 * PB + c0, PB, out + c0 * out_stride + r0, out_stride);
     return 1;
 }
+
+/* The inverse: nb poses of a block of out-shaped rows (stride in_stride) into acc[rows][PB]. */
+static inline int load_tiles_f32(const float *in, int64_t in_stride, float *acc, int64_t rows,
+                                 int64_t nb)
+{
+    if (nb % 16 != 0 || rows % 16 != 0) return 0;
+    for (int64_t c0 = 0; c0 < nb; c0 += 16)
+        for (int64_t r0 = 0; r0 < rows; r0 += 16)
+            transpose16_store(in + c0 * in_stride + r0, in_stride, acc + r0 * PB + c0, PB);
+    return 1;
+}
 #else
 static inline int store_tiles_f32(const float *acc, int64_t rows, int64_t nb, float *out,
                                   int64_t out_stride)
@@ -75,11 +86,23 @@ static inline int store_tiles_f32(const float *acc, int64_t rows, int64_t nb, fl
     (void)acc; (void)rows; (void)nb; (void)out; (void)out_stride;
     return 0;
 }
+static inline int load_tiles_f32(const float *in, int64_t in_stride, float *acc, int64_t rows,
+                                 int64_t nb)
+{
+    (void)in; (void)in_stride; (void)acc; (void)rows; (void)nb;
+    return 0;
+}
 #endif
 static inline int store_tiles_f64(const double *acc, int64_t rows, int64_t nb, double *out,
                                   int64_t out_stride)
 {
     (void)acc; (void)rows; (void)nb; (void)out; (void)out_stride;
+    return 0;
+}
+static inline int load_tiles_f64(const double *in, int64_t in_stride, double *acc, int64_t rows,
+                                 int64_t nb)
+{
+    (void)in; (void)in_stride; (void)acc; (void)rows; (void)nb;
     return 0;
 }
 
@@ -193,12 +216,62 @@ LBS_FORWARD_FEW(lbs_forward_few_f64, double, LBS_FEW_VERTEX(double))
 /* Backward of LBS. grad_out (B, V, 3). Outputs (each may be NULL):
  *   grad_affine (J, 12, B): accumulated per thread in scratch (threads, J, 12, B), then summed;
  *   grad_weights (V, K); grad_rest (V, 3). */
-#define LBS_BACKWARD(NAME, REAL)                                                                  \
+/* One vertex block of the LBS backward for W poses (compile-time where it can be). */
+#define LBS_BACKWARD_BLOCK(REAL, W)                                                               \
+    for (int64_t v = v0; v < v1; ++v) {                                                           \
+        const REAL *g0 = g[v - v0][0], *g1 = g[v - v0][1], *g2 = g[v - v0][2];                    \
+        REAL x = rest[3 * v], y = rest[3 * v + 1], z = rest[3 * v + 2];                           \
+        REAL rx = 0, ry = 0, rz = 0;                                                              \
+        for (int64_t k = 0; k < K; ++k) {                                                         \
+            REAL w = weights[v * K + k];                                                          \
+            int64_t j = indices[v * K + k];                                                       \
+            const REAL *t = table + j * 12 * pw;                                                  \
+            if (grad_weights) {                                                                   \
+                REAL s = 0;                                                                       \
+                _Pragma("omp simd reduction(+:s)")                                                \
+                for (int64_t b = 0; b < (W); ++b)                                                 \
+                    s += g0[b] * (x * t[b] + y * t[pw + b] + z * t[2 * pw + b] + t[3 * pw + b])   \
+                       + g1[b] * (x * t[4 * pw + b] + y * t[5 * pw + b] + z * t[6 * pw + b]       \
+                                  + t[7 * pw + b])                                                \
+                       + g2[b] * (x * t[8 * pw + b] + y * t[9 * pw + b] + z * t[10 * pw + b]      \
+                                  + t[11 * pw + b]);                                              \
+                grad_weights[v * K + k] += s;                                                     \
+            }                                                                                     \
+            if (w == 0) continue;                                                                 \
+            if (grad_rest) {                                                                      \
+                REAL sx = 0, sy = 0, sz = 0;                                                      \
+                _Pragma("omp simd reduction(+:sx,sy,sz)")                                         \
+                for (int64_t b = 0; b < (W); ++b) {                                               \
+                    sx += t[b] * g0[b] + t[4 * pw + b] * g1[b] + t[8 * pw + b] * g2[b];           \
+                    sy += t[pw + b] * g0[b] + t[5 * pw + b] * g1[b] + t[9 * pw + b] * g2[b];      \
+                    sz += t[2 * pw + b] * g0[b] + t[6 * pw + b] * g1[b] + t[10 * pw + b] * g2[b]; \
+                }                                                                                 \
+                rx += w * sx; ry += w * sy; rz += w * sz;                                         \
+            }                                                                                     \
+            if (mine) {                                                                           \
+                REAL *m = mine + ((b0 / pw) * J + j) * 12 * pw;                                   \
+                REAL wx = w * x, wy = w * y, wz = w * z;                                          \
+                _Pragma("omp simd")                                                               \
+                for (int64_t b = 0; b < (W); ++b) {                                               \
+                    m[b] += wx * g0[b]; m[pw + b] += wy * g0[b];                                  \
+                    m[2 * pw + b] += wz * g0[b]; m[3 * pw + b] += w * g0[b];                      \
+                    m[4 * pw + b] += wx * g1[b]; m[5 * pw + b] += wy * g1[b];                     \
+                    m[6 * pw + b] += wz * g1[b]; m[7 * pw + b] += w * g1[b];                      \
+                    m[8 * pw + b] += wx * g2[b]; m[9 * pw + b] += wy * g2[b];                     \
+                    m[10 * pw + b] += wz * g2[b]; m[11 * pw + b] += w * g2[b];                    \
+                }                                                                                 \
+            }                                                                                     \
+        }                                                                                         \
+        if (grad_rest) { grad_rest[3 * v] += rx; grad_rest[3 * v + 1] += ry;                      \
+                         grad_rest[3 * v + 2] += rz; }                                            \
+    }
+
+#define LBS_BACKWARD(NAME, REAL, LOAD)                                                            \
 void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *rest, const REAL *weights,      \
           const int64_t *indices, const REAL *affine, const REAL *grad_out, REAL *grad_affine,     \
           REAL *grad_weights, REAL *grad_rest, REAL *scratch, int threads)                         \
 {                                                                                                 \
-    int64_t blocks = (V + VB - 1) / VB, size = ((B + pw - 1) / pw) * J * 12 * pw;                                        \
+    int64_t blocks = (V + VB - 1) / VB, size = ((B + pw - 1) / pw) * J * 12 * pw;                 \
     if (grad_affine) memset(scratch, 0, sizeof(REAL) * size * threads);                           \
     _Pragma("omp parallel num_threads(threads) if(threads > 1)")                                  \
     {                                                                                             \
@@ -206,6 +279,7 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *re
         REAL g[VB][3][PB];                                                                        \
         for (int64_t b0 = 0; b0 < B; b0 += pw) {                                                  \
             int64_t nb = B - b0 < pw ? B - b0 : pw;                                               \
+            const REAL *table = affine + (b0 / pw) * J * 12 * pw;                                 \
             _Pragma("omp for schedule(static) nowait")                                            \
             for (int64_t blk = 0; blk < blocks; ++blk) {                                          \
                 int64_t v0 = blk * VB, v1 = v0 + VB < V ? v0 + VB : V;                            \
@@ -214,63 +288,18 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *re
                     if (grad_rest) { grad_rest[3 * v] = 0; grad_rest[3 * v + 1] = 0;              \
                                      grad_rest[3 * v + 2] = 0; }                                  \
                 }                                                                                 \
-                for (int64_t b = 0; b < nb; ++b) {                                                \
-                    const REAL *go = grad_out + ((b0 + b) * V + v0) * 3;                          \
-                    for (int64_t v = 0; v < v1 - v0; ++v) {                                       \
-                        g[v][0][b] = go[3 * v]; g[v][1][b] = go[3 * v + 1];                       \
-                        g[v][2][b] = go[3 * v + 2];                                               \
-                    }                                                                             \
-                }                                                                                 \
-                for (int64_t v = v0; v < v1; ++v) {                                               \
-                    const REAL *g0 = g[v - v0][0], *g1 = g[v - v0][1], *g2 = g[v - v0][2];        \
-                    REAL x = rest[3 * v], y = rest[3 * v + 1], z = rest[3 * v + 2];               \
-                    REAL rx = 0, ry = 0, rz = 0;                                                  \
-                    for (int64_t k = 0; k < K; ++k) {                                             \
-                        REAL w = weights[v * K + k];                                              \
-                        int64_t j = indices[v * K + k];                                           \
-                        const REAL *t = affine + ((b0 / pw) * J + j) * 12 * pw;                                 \
-                        if (grad_weights) {                                                       \
-                            REAL s = 0;                                                           \
-                            _Pragma("omp simd reduction(+:s)")                                    \
-                            for (int64_t b = 0; b < nb; ++b)                                      \
-                                s += g0[b] * (x * t[b] + y * t[pw + b] + z * t[2 * pw + b]          \
-                                              + t[3 * pw + b])                                     \
-                                   + g1[b] * (x * t[4 * pw + b] + y * t[5 * pw + b]                 \
-                                              + z * t[6 * pw + b] + t[7 * pw + b])                  \
-                                   + g2[b] * (x * t[8 * pw + b] + y * t[9 * pw + b]                 \
-                                              + z * t[10 * pw + b] + t[11 * pw + b]);               \
-                            grad_weights[v * K + k] += s;                                         \
-                        }                                                                         \
-                        if (w == 0) continue;                                                     \
-                        if (grad_rest) {                                                          \
-                            REAL sx = 0, sy = 0, sz = 0;                                          \
-                            _Pragma("omp simd reduction(+:sx,sy,sz)")                             \
-                            for (int64_t b = 0; b < nb; ++b) {                                    \
-                                sx += t[b] * g0[b] + t[4 * pw + b] * g1[b] + t[8 * pw + b] * g2[b]; \
-                                sy += t[pw + b] * g0[b] + t[5 * pw + b] * g1[b]                     \
-                                      + t[9 * pw + b] * g2[b];                                     \
-                                sz += t[2 * pw + b] * g0[b] + t[6 * pw + b] * g1[b]                 \
-                                      + t[10 * pw + b] * g2[b];                                    \
-                            }                                                                     \
-                            rx += w * sx; ry += w * sy; rz += w * sz;                             \
-                        }                                                                         \
-                        if (mine) {                                                               \
-                            REAL *m = mine + ((b0 / pw) * J + j) * 12 * pw;                                     \
-                            REAL wx = w * x, wy = w * y, wz = w * z;                              \
-                            _Pragma("omp simd")                                                   \
-                            for (int64_t b = 0; b < nb; ++b) {                                    \
-                                m[b] += wx * g0[b]; m[pw + b] += wy * g0[b];                       \
-                                m[2 * pw + b] += wz * g0[b]; m[3 * pw + b] += w * g0[b];            \
-                                m[4 * pw + b] += wx * g1[b]; m[5 * pw + b] += wy * g1[b];           \
-                                m[6 * pw + b] += wz * g1[b]; m[7 * pw + b] += w * g1[b];            \
-                                m[8 * pw + b] += wx * g2[b]; m[9 * pw + b] += wy * g2[b];           \
-                                m[10 * pw + b] += wz * g2[b]; m[11 * pw + b] += w * g2[b];          \
-                            }                                                                     \
+                const REAL *gin = grad_out + (b0 * V + v0) * 3;                                   \
+                if (!(v1 - v0 == VB && LOAD(gin, 3 * V, &g[0][0][0], 3 * VB, nb)))                \
+                    for (int64_t b = 0; b < nb; ++b) {                                            \
+                        const REAL *go = gin + b * V * 3;                                         \
+                        for (int64_t v = 0; v < v1 - v0; ++v) {                                   \
+                            g[v][0][b] = go[3 * v]; g[v][1][b] = go[3 * v + 1];                   \
+                            g[v][2][b] = go[3 * v + 2];                                           \
                         }                                                                         \
                     }                                                                             \
-                    if (grad_rest) { grad_rest[3 * v] += rx; grad_rest[3 * v + 1] += ry;          \
-                                     grad_rest[3 * v + 2] += rz; }                                \
-                }                                                                                 \
+                if (pw == 32 && nb == 32) { LBS_BACKWARD_BLOCK(REAL, 32) }                        \
+                else if (pw == 16 && nb == 16) { LBS_BACKWARD_BLOCK(REAL, 16) }                   \
+                else { LBS_BACKWARD_BLOCK(REAL, nb) }                                             \
             }                                                                                     \
         }                                                                                         \
     }                                                                                             \
@@ -467,8 +496,8 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, const REAL *rest, const RE
 
 LBS_FORWARD(lbs_forward_f32, float, store_tiles_f32)
 LBS_FORWARD(lbs_forward_f64, double, store_tiles_f64)
-LBS_BACKWARD(lbs_backward_f32, float)
-LBS_BACKWARD(lbs_backward_f64, double)
+LBS_BACKWARD(lbs_backward_f32, float, load_tiles_f32)
+LBS_BACKWARD(lbs_backward_f64, double, load_tiles_f64)
 LBS_BACKWARD_FEW(lbs_backward_few_f32, float)
 LBS_BACKWARD_FEW(lbs_backward_few_f64, double)
 DQS_FORWARD(dqs_forward_f32, float, 0, store_tiles_f32)

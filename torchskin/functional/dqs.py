@@ -71,6 +71,7 @@ from __future__ import annotations
 import torch
 
 from .. import _kernels, _precision
+from .._chunks import run_in_pose_chunks
 from .._utils import check_finite, check_same_float, check_shape, checks_enabled, eps_for
 from ..errors import TorchskinError, ValueCheckError
 from ._sparse import row_sparse_matmul
@@ -468,8 +469,20 @@ def dual_quaternion_skinning(
             verts, weights, indices, pivots, flat, eps_for(verts.dtype), terms
         )
         return posed.reshape(batch + verts.shape)
+    unbatched = verts.dim() == 2 and weights.dim() == 2
+    if unbatched and (bind_matrices is None or bind_matrices.dim() == 3):
+        # Large batches in chunks of poses: the intermediates stay under the memory budget.
+        chunked = run_in_pose_chunks(
+            lambda part: dual_quaternion_skinning(
+                verts, weights, part, indices, pivot, nonrigid, bind_matrices
+            ),
+            transforms,
+            verts.shape[0] * (8 * weights.shape[-1] + 16),
+        )
+        if chunked is not None:
+            return chunked
     terms = _bone_terms(transforms, nonrigid, bind_matrices)
-    if verts.dim() == 2 and weights.dim() == 2 and pivot != "running":
+    if unbatched and pivot != "running":
         batch = terms[0].shape[:-2]
         flat = tuple(None if x is None else x.reshape((-1,) + x.shape[-2:]) for x in terms)
         real, dual, points = _blend_sparse(verts, weights, indices, flat, nonrigid, pivot)

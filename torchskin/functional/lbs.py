@@ -20,6 +20,7 @@ from __future__ import annotations
 import torch
 
 from .. import _kernels, _precision
+from .._chunks import run_in_pose_chunks
 from .._utils import check_float, check_same_float, check_shape
 from ..errors import ShapeError, WeightsError
 from ._sparse import row_sparse_matmul
@@ -140,6 +141,16 @@ def compact_skinning(
         raise WeightsError(
             f"joint indices need at least {int(columns.max()) // 4 + 1} transforms, got J={joints}"
         )
+    # Large batches in chunks of poses: the product and its transposed copy stay bounded.
+    chunked = run_in_pose_chunks(
+        lambda part: _unstack_positions(
+            row_sparse_matmul(values, columns, _stack_columns(part)), part.shape[:1]
+        ),
+        transforms,
+        6 * values.shape[0],
+    )
+    if chunked is not None:
+        return chunked
     flat = transforms.reshape((-1, joints, 4, 4))
     posed = row_sparse_matmul(values, columns, _stack_columns(flat))
     return _unstack_positions(posed, transforms.shape[:-3])
@@ -198,6 +209,13 @@ def linear_blend_skinning(
             posed = _kernels.lbs_forward(verts, weights, indices, flat)
             return posed.reshape(transforms.shape[:-3] + verts.shape)
         return compact_skinning(*compact_coefficients(verts, weights, indices), transforms)
+    chunked = run_in_pose_chunks(  # large batches: the product's copy stays bounded
+        lambda part: linear_blend_skinning(verts, weights, part, indices),
+        transforms,
+        6 * verts.shape[0],
+    )
+    if chunked is not None:
+        return chunked
     batch = transforms.shape[:-3]
     flat = transforms.reshape((-1, joints, 4, 4))
     homogeneous = torch.cat([verts, torch.ones_like(verts[:, :1])], dim=-1)  # (V, 4)
