@@ -516,7 +516,9 @@ void dqs_forward_few_rigid_f32(int64_t V, int64_t K, int64_t J, int64_t B, const
                                const int64_t *pivots, int running, const float *real,
                                const float *dual, float eps, float *out, int threads)
 {
-    float *table = (float *)malloc(sizeof(float) * (size_t)(8 * J + 8));
+    /* rows of 8 floats per joint, then (fixed pivots) the J x J signs of p_pivot . r_j: the
+     * antipodality test depends only on the pair, so it is made once per pose, not per vertex */
+    float *table = (float *)malloc(sizeof(float) * (size_t)(8 * J + J * J + 8));
     if (!table) { /* no memory for the table: the scalar form needs none */
         dqs_forward_few_rigid_scalar_f32(V, K, J, B, rest, weights, indices, pivots, running,
                                          real, dual, eps, out, threads);
@@ -528,22 +530,37 @@ void dqs_forward_few_rigid_f32(int64_t V, int64_t K, int64_t J, int64_t B, const
                 table[8 * j + c] = real[(b * J + j) * 4 + c];
                 table[8 * j + 4 + c] = dual[(b * J + j) * 4 + c];
             }
+        float *signs = table + 8 * J;
+        if (!running)
+            for (int64_t i = 0; i < J; ++i)
+                for (int64_t j = 0; j < J; ++j) {
+                    const float *pi = table + 8 * i, *rj = table + 8 * j;
+                    float d = pi[0] * rj[0] + pi[1] * rj[1] + pi[2] * rj[2] + pi[3] * rj[3];
+                    signs[i * J + j] = d < 0 ? -1.0f : 1.0f;
+                }
         float *ob = out + b * V * 3;
 #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
         for (int64_t v = 0; v < V; ++v) {
             float x = rest[3 * v], y = rest[3 * v + 1], z = rest[3 * v + 2];
             __m256 q = _mm256_setzero_ps();
-            __m128 pivot = running ? _mm_setzero_ps() : _mm_loadu_ps(table + 8 * pivots[v]);
-            for (int64_t k = 0; k < K; ++k) {
-                float w = weights[v * K + k];
-                if (w == 0) continue;
-                __m256 rg = _mm256_loadu_ps(table + 8 * indices[v * K + k]);
-                __m128 ref = running ? _mm256_castps256_ps128(q) : pivot;
-                __m128 d = _mm_mul_ps(ref, _mm256_castps256_ps128(rg));
-                d = _mm_add_ps(d, _mm_movehl_ps(d, d));
-                d = _mm_add_ss(d, _mm_movehdup_ps(d));
-                float sw = _mm_cvtss_f32(d) < 0 ? -w : w;
-                q = _mm256_fmadd_ps(_mm256_set1_ps(sw), rg, q);
+            if (running) {
+                for (int64_t k = 0; k < K; ++k) {
+                    float w = weights[v * K + k];
+                    if (w == 0) continue;
+                    __m256 rg = _mm256_loadu_ps(table + 8 * indices[v * K + k]);
+                    __m128 d = _mm_mul_ps(_mm256_castps256_ps128(q), _mm256_castps256_ps128(rg));
+                    d = _mm_add_ps(d, _mm_movehl_ps(d, d));
+                    d = _mm_add_ss(d, _mm_movehdup_ps(d));
+                    float sw = _mm_cvtss_f32(d) < 0 ? -w : w;
+                    q = _mm256_fmadd_ps(_mm256_set1_ps(sw), rg, q);
+                }
+            } else {
+                const float *row = signs + pivots[v] * J;
+                for (int64_t k = 0; k < K; ++k) {
+                    int64_t j = indices[v * K + k];
+                    __m256 rg = _mm256_loadu_ps(table + 8 * j);
+                    q = _mm256_fmadd_ps(_mm256_set1_ps(weights[v * K + k] * row[j]), rg, q);
+                }
             }
             float c[8];
             _mm256_storeu_ps(c, q);
