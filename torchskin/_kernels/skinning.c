@@ -22,8 +22,9 @@
 #define PB 32
 
 /* Writing a block's accumulators acc[VB][3][PB] ((vertex, coordinate) rows, pose columns) into
- * out (B, V, 3) is a transpose. store_tiles_* does it for a full block of nb (a multiple of 16)
- * float32 poses in 16x16 AVX-512 register tiles and returns 1; 0 means "use the scalar loop". */
+ * out (B, V, 3) is a transpose, and so is reading a gradient the other way. transpose_tiles_*
+ * does it for full blocks of float32 in 16x16 AVX-512 register tiles and returns 1; 0 means
+ * "use the scalar loop" (double, no AVX-512, partial blocks). */
 #if defined(__AVX2__) || defined(__AVX512F__)
 #include <immintrin.h>
 #endif
@@ -59,52 +60,22 @@ static inline void transpose16_store(const float *src, int64_t src_stride, float
     }
 }
 
-static inline int store_tiles_f32(const float *acc, int64_t rows, int64_t nb, float *out,
-                                  int64_t out_stride)
+/* dst[c * dst_stride + r] = src[r * src_stride + c] for r < rows, c < cols, both multiples
+ * of 16, in 16x16 tiles; returns 0 (the caller's scalar loop) otherwise. */
+static inline int transpose_tiles_f32(const float *src, int64_t src_stride, float *dst,
+                                      int64_t dst_stride, int64_t rows, int64_t cols)
 {
-    if (nb % 16 != 0 || rows % 16 != 0) return 0;
-    for (int64_t c0 = 0; c0 < nb; c0 += 16)
+    if (rows % 16 != 0 || cols % 16 != 0) return 0;
+    for (int64_t c0 = 0; c0 < cols; c0 += 16)
         for (int64_t r0 = 0; r0 < rows; r0 += 16)
-            transpose16_store(acc + r0 * PB + c0, PB, out + c0 * out_stride + r0, out_stride);
-    return 1;
-}
-
-/* The inverse: nb poses of a block of out-shaped rows (stride in_stride) into acc[rows][PB]. */
-static inline int load_tiles_f32(const float *in, int64_t in_stride, float *acc, int64_t rows,
-                                 int64_t nb)
-{
-    if (nb % 16 != 0 || rows % 16 != 0) return 0;
-    for (int64_t c0 = 0; c0 < nb; c0 += 16)
-        for (int64_t r0 = 0; r0 < rows; r0 += 16)
-            transpose16_store(in + c0 * in_stride + r0, in_stride, acc + r0 * PB + c0, PB);
+            transpose16_store(src + r0 * src_stride + c0, src_stride,
+                              dst + c0 * dst_stride + r0, dst_stride);
     return 1;
 }
 #else
-static inline int store_tiles_f32(const float *acc, int64_t rows, int64_t nb, float *out,
-                                  int64_t out_stride)
-{
-    (void)acc; (void)rows; (void)nb; (void)out; (void)out_stride;
-    return 0;
-}
-static inline int load_tiles_f32(const float *in, int64_t in_stride, float *acc, int64_t rows,
-                                 int64_t nb)
-{
-    (void)in; (void)in_stride; (void)acc; (void)rows; (void)nb;
-    return 0;
-}
+#define transpose_tiles_f32(src, src_stride, dst, dst_stride, rows, cols) 0
 #endif
-static inline int store_tiles_f64(const double *acc, int64_t rows, int64_t nb, double *out,
-                                  int64_t out_stride)
-{
-    (void)acc; (void)rows; (void)nb; (void)out; (void)out_stride;
-    return 0;
-}
-static inline int load_tiles_f64(const double *in, int64_t in_stride, double *acc, int64_t rows,
-                                 int64_t nb)
-{
-    (void)in; (void)in_stride; (void)acc; (void)rows; (void)nb;
-    return 0;
-}
+#define transpose_tiles_f64(src, src_stride, dst, dst_stride, rows, cols) 0
 
 /* One vertex block of LBS for W poses (W a compile-time constant where it can be, so the pose
  * loop is unrolled and each vertex's accumulators stay in registers across its influences). */
@@ -131,7 +102,7 @@ static inline int load_tiles_f64(const double *in, int64_t in_stride, double *ac
         for (int64_t b = 0; b < (W); ++b) { c0[b] = a0[b]; c1[b] = a1[b]; c2[b] = a2[b]; }        \
     }
 
-#define LBS_FORWARD(NAME, REAL, STORE)                                                            \
+#define LBS_FORWARD(NAME, REAL, TILES)                                                            \
 void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *rest, const REAL *weights,      \
           const int64_t *indices, const REAL *affine, REAL *out, int threads)                      \
 {                                                                                                 \
@@ -146,7 +117,7 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *re
             if (pw == 32 && nb == 32) { LBS_BLOCK(REAL, 32) }                                     \
             else if (pw == 16 && nb == 16) { LBS_BLOCK(REAL, 16) }                                \
             else { LBS_BLOCK(REAL, nb) }                                                          \
-            if (v1 - v0 == VB && STORE(&acc[0][0][0], 3 * VB, nb, out + (b0 * V + v0) * 3, 3 * V)) \
+            if (v1 - v0 == VB && TILES(&acc[0][0][0], PB, out + (b0 * V + v0) * 3, 3 * V, 3 * VB, nb)) \
                 continue;                                                                         \
             for (int64_t b = 0; b < nb; ++b) {                                                    \
                 REAL *o = out + ((b0 + b) * V + v0) * 3;                                          \
@@ -266,7 +237,7 @@ LBS_FORWARD_FEW(lbs_forward_few_f64, double, LBS_FEW_VERTEX(double))
                          grad_rest[3 * v + 2] += rz; }                                            \
     }
 
-#define LBS_BACKWARD(NAME, REAL, LOAD)                                                            \
+#define LBS_BACKWARD(NAME, REAL, TILES)                                                            \
 void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *rest, const REAL *weights,      \
           const int64_t *indices, const REAL *affine, const REAL *grad_out, REAL *grad_affine,     \
           REAL *grad_weights, REAL *grad_rest, REAL *scratch, int threads)                         \
@@ -289,7 +260,7 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *re
                                      grad_rest[3 * v + 2] = 0; }                                  \
                 }                                                                                 \
                 const REAL *gin = grad_out + (b0 * V + v0) * 3;                                   \
-                if (!(v1 - v0 == VB && LOAD(gin, 3 * V, &g[0][0][0], 3 * VB, nb)))                \
+                if (!(v1 - v0 == VB && TILES(gin, 3 * V, &g[0][0][0], PB, nb, 3 * VB)))            \
                     for (int64_t b = 0; b < nb; ++b) {                                            \
                         const REAL *go = gin + b * V * 3;                                         \
                         for (int64_t v = 0; v < v1 - v0; ++v) {                                   \
@@ -419,7 +390,7 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, const REAL *rest, const RE
         }                                                                                         \
     }
 
-#define DQS_FORWARD(NAME, REAL, RIGID, STORE)                                                     \
+#define DQS_FORWARD(NAME, REAL, RIGID, TILES)                                                     \
 void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *rest, const REAL *weights,      \
           const int64_t *indices, const int64_t *pivots, int running, const REAL *real,            \
           const REAL *dual, REAL eps, REAL *out, int threads)                                      \
@@ -436,7 +407,7 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *re
             if (pw == 32 && nb == 32) { DQS_BLOCK(REAL, RIGID, 32) }                              \
             else if (pw == 16 && nb == 16) { DQS_BLOCK(REAL, RIGID, 16) }                         \
             else { DQS_BLOCK(REAL, RIGID, nb) }                                                   \
-            if (v1 - v0 == VB && STORE(&acc[0][0][0], 3 * VB, nb, out + (b0 * V + v0) * 3, 3 * V)) \
+            if (v1 - v0 == VB && TILES(&acc[0][0][0], PB, out + (b0 * V + v0) * 3, 3 * V, 3 * VB, nb)) \
                 continue;                                                                         \
             for (int64_t b = 0; b < nb; ++b) {                                                    \
                 REAL *o = out + ((b0 + b) * V + v0) * 3;                                          \
@@ -494,16 +465,16 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, const REAL *rest, const RE
     }                                                                                             \
 }
 
-LBS_FORWARD(lbs_forward_f32, float, store_tiles_f32)
-LBS_FORWARD(lbs_forward_f64, double, store_tiles_f64)
-LBS_BACKWARD(lbs_backward_f32, float, load_tiles_f32)
-LBS_BACKWARD(lbs_backward_f64, double, load_tiles_f64)
+LBS_FORWARD(lbs_forward_f32, float, transpose_tiles_f32)
+LBS_FORWARD(lbs_forward_f64, double, transpose_tiles_f64)
+LBS_BACKWARD(lbs_backward_f32, float, transpose_tiles_f32)
+LBS_BACKWARD(lbs_backward_f64, double, transpose_tiles_f64)
 LBS_BACKWARD_FEW(lbs_backward_few_f32, float)
 LBS_BACKWARD_FEW(lbs_backward_few_f64, double)
-DQS_FORWARD(dqs_forward_f32, float, 0, store_tiles_f32)
-DQS_FORWARD(dqs_forward_f64, double, 0, store_tiles_f64)
-DQS_FORWARD(dqs_forward_rigid_f32, float, 1, store_tiles_f32)
-DQS_FORWARD(dqs_forward_rigid_f64, double, 1, store_tiles_f64)
+DQS_FORWARD(dqs_forward_f32, float, 0, transpose_tiles_f32)
+DQS_FORWARD(dqs_forward_f64, double, 0, transpose_tiles_f64)
+DQS_FORWARD(dqs_forward_rigid_f32, float, 1, transpose_tiles_f32)
+DQS_FORWARD(dqs_forward_rigid_f64, double, 1, transpose_tiles_f64)
 DQS_FORWARD_FEW(dqs_forward_few_f32, float, 0)
 DQS_FORWARD_FEW(dqs_forward_few_f64, double, 0)
 DQS_FORWARD_FEW(dqs_forward_few_rigid_scalar_f32, float, 1)
