@@ -11,6 +11,7 @@ import torch
 from .errors import DTypeError, ShapeError, ValueCheckError
 
 __all__ = [
+    "broadcast_shapes",
     "check_shape",
     "check_float",
     "check_same_float",
@@ -31,6 +32,32 @@ _EPS = {
     torch.float32: {"tiny": 1e-12, "small_angle": 0.1, "series": 0.3},
     torch.float64: {"tiny": 1e-30, "small_angle": 1e-2, "series": 0.05},
 }
+
+
+def broadcast_shapes(*shapes: Sequence[int]) -> torch.Size:
+    """The broadcast of ``shapes``, as :func:`torch.broadcast_shapes` computes it.
+
+    Pure Python: ``torch.broadcast_shapes`` imports sympy on its first call (0.4-0.7 s), which
+    every process would pay on its first skinning call.
+
+    Raises:
+        RuntimeError: when the shapes do not broadcast (torch's exception type).
+    """
+    result: list[int] = []
+    for shape in shapes:
+        shape = tuple(shape)
+        if len(shape) > len(result):
+            result = [1] * (len(shape) - len(result)) + result
+        offset = len(result) - len(shape)
+        for i, size in enumerate(shape):
+            current = result[offset + i]
+            if size != current and size != 1 and current != 1:
+                raise RuntimeError(
+                    f"shape mismatch: {tuple(shapes)} cannot be broadcast to a single shape"
+                )
+            if current == 1:
+                result[offset + i] = size
+    return torch.Size(result)
 
 
 def eps_for(dtype: torch.dtype, kind: str = "tiny") -> float:

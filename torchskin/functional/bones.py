@@ -41,7 +41,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from .._utils import check_float, check_shape, eps_for
+from .._utils import broadcast_shapes, check_float, check_shape, eps_for
 from ..errors import SkeletonError, ValueCheckError
 from .rotation import matrix_to_quaternion, polar_decomposition, quaternion_conjugate
 from .rotation import quaternion_multiply as _qmul
@@ -261,7 +261,7 @@ def rotate_about_axis(
     c = torch.cos(angles).unsqueeze(-1)
     s = torch.sin(angles).unsqueeze(-1)
     along = (axes * x).sum(-1, keepdim=True)
-    batch = torch.broadcast_shapes(axes.shape, x.shape)
+    batch = broadcast_shapes(axes.shape, x.shape)
     cross = torch.linalg.cross(axes.expand(batch), x.expand(batch))
     return centers + c * x + s * cross + (1.0 - c) * along * axes
 

@@ -72,7 +72,14 @@ import torch
 
 from .. import _kernels, _precision
 from .._chunks import run_in_pose_chunks
-from .._utils import check_finite, check_same_float, check_shape, checks_enabled, eps_for
+from .._utils import (
+    broadcast_shapes,
+    check_finite,
+    check_same_float,
+    check_shape,
+    checks_enabled,
+    eps_for,
+)
 from ..errors import TorchskinError, ValueCheckError
 from ._sparse import row_sparse_matmul
 from .dual_quaternion import translation_to_dual_part
@@ -301,7 +308,7 @@ def _blend_gather(
     real, signed, stretch = terms
     q = real[..., indices, :]  # (..., V, K, 4)
     if pivot == "running":
-        batch = torch.broadcast_shapes(q.shape[:-1], weights.shape)
+        batch = broadcast_shapes(q.shape[:-1], weights.shape)
         signs = _running_signs(q.expand(batch + (4,)), weights.expand(batch))
     else:
         p = _gather_joint(real, _pivot_joints(weights, indices, pivot))  # (..., V, 4)
@@ -320,7 +327,7 @@ def _blend_gather(
 
 def _gather_joint(values: torch.Tensor, joints: torch.Tensor) -> torch.Tensor:
     """``values[..., joints[..., v], :]`` for per-vertex joints, broadcasting batch dims."""
-    batch = torch.broadcast_shapes(values.shape[:-2], joints.shape[:-1])
+    batch = broadcast_shapes(values.shape[:-2], joints.shape[:-1])
     values = values.expand(batch + values.shape[-2:])
     joints = joints.expand(batch + joints.shape[-1:])
     index = joints.unsqueeze(-1).expand(joints.shape + (values.shape[-1],))

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import torch
 
-from .._utils import check_float, check_shape, checks_enabled, eps_for
+from .._utils import broadcast_shapes, check_float, check_shape, checks_enabled, eps_for
 from ..errors import ValueCheckError
 from .rotation import matrix_to_quaternion, quaternion_multiply, quaternion_to_matrix
 
@@ -48,7 +48,7 @@ def translation_to_dual_part(quaternions: torch.Tensor, translations: torch.Tens
     """
     check_shape("quaternions", quaternions, ("...", 4))
     check_shape("translations", translations, ("...", 3))
-    batch = torch.broadcast_shapes(quaternions.shape[:-1], translations.shape[:-1])
+    batch = broadcast_shapes(quaternions.shape[:-1], translations.shape[:-1])
     w = quaternions[..., :1].expand(batch + (1,))
     u = quaternions[..., 1:].expand(batch + (3,))
     t = translations.expand(batch + (3,))
@@ -214,7 +214,7 @@ def _apply_unnormalized(
     real: torch.Tensor, dual: torch.Tensor, points: torch.Tensor
 ) -> torch.Tensor:
     """``p'`` of the closed form with the division by ``|r|^2`` done once (clamped)."""
-    batch = torch.broadcast_shapes(real.shape[:-1], points.shape[:-1])
+    batch = broadcast_shapes(real.shape[:-1], points.shape[:-1])
     a0 = real[..., :1]
     d0 = real[..., 1:]
     ae = dual[..., :1]

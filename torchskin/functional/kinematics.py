@@ -12,7 +12,14 @@ from collections.abc import Sequence
 import torch
 
 from .. import _kernels
-from .._utils import check_finite, check_float, check_same_float, check_shape, checks_enabled
+from .._utils import (
+    broadcast_shapes,
+    check_finite,
+    check_float,
+    check_same_float,
+    check_shape,
+    checks_enabled,
+)
 from ..errors import SkeletonError, ValueCheckError
 from .rotation import quaternion_to_matrix
 
@@ -116,7 +123,7 @@ def trs_to_matrix(
     check_shape("translation", translation, ("...", 3))
     check_shape("rotation", rotation, ("...", 4))
     check_shape("scale", scale, ("...", 3))
-    batch = torch.broadcast_shapes(translation.shape[:-1], rotation.shape[:-1], scale.shape[:-1])
+    batch = broadcast_shapes(translation.shape[:-1], rotation.shape[:-1], scale.shape[:-1])
     linear = quaternion_to_matrix(rotation) * scale.unsqueeze(-2)  # R @ diag(s)
     linear = linear.expand(batch + (3, 3))
     translation = translation.expand(batch + (3,))

@@ -60,7 +60,14 @@ from typing import NamedTuple
 
 import torch
 
-from .._utils import check_finite, check_float, check_same_float, check_shape, checks_enabled
+from .._utils import (
+    broadcast_shapes,
+    check_finite,
+    check_float,
+    check_same_float,
+    check_shape,
+    checks_enabled,
+)
 from ..errors import TorchskinError, ValueCheckError
 from .dual_quaternion import (
     _rigidity_error,
@@ -260,7 +267,7 @@ def _karcher(
         raise TorchskinError(f"`iterations` must be a non-negative int, got {iterations!r}")
     if tolerance is None:
         tolerance = _KARCHER_TOLERANCE.get(transforms.dtype, 1e-5)
-    batch = torch.broadcast_shapes(transforms.shape[:-3], weights.shape[:-1], start.shape[:-2])
+    batch = broadcast_shapes(transforms.shape[:-3], weights.shape[:-1], start.shape[:-2])
     mean = start.expand(batch + (4, 4))
     count = torch.zeros(batch, dtype=torch.long, device=transforms.device)
     for _ in range(iterations):

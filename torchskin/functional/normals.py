@@ -47,7 +47,7 @@ from typing import NamedTuple
 
 import torch
 
-from .._utils import check_float, check_same_float, check_shape, eps_for
+from .._utils import broadcast_shapes, check_float, check_same_float, check_shape, eps_for
 from ..errors import ShapeError, TorchskinError
 from .dqs import (
     NONRIGID_RULES,
@@ -257,7 +257,7 @@ def cofactor(matrix: torch.Tensor) -> torch.Tensor:
 
 def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``a x b`` with broadcasting over all leading dims."""
-    shape = torch.broadcast_shapes(a.shape, b.shape)
+    shape = broadcast_shapes(a.shape, b.shape)
     return torch.linalg.cross(a.expand(shape), b.expand(shape))
 
 
@@ -600,7 +600,7 @@ def _dqs_blend(
     real, dual, _ = _bone_terms(transforms, "blender", bind_matrices)
     q = real[..., indices, :]  # (..., V, S, 4)
     if pivot == "running":
-        batch = torch.broadcast_shapes(q.shape[:-1], weights.shape)
+        batch = broadcast_shapes(q.shape[:-1], weights.shape)
         signs = _running_signs(q.expand(batch + (4,)), weights.expand(batch))
     else:
         p = _gather_joint(real, _pivot_joints(weights, indices, pivot))  # (..., V, 4)
@@ -616,7 +616,7 @@ def _dqs_blend(
 
 def _rotate(real: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """``R(b0 / |b0|) x`` for unnormalised ``b0 = (a, d)``: ``x + 2 d x (d x x + a x) / |b0|^2``."""
-    shape = torch.broadcast_shapes(real.shape[:-1], x.shape[:-1])
+    shape = broadcast_shapes(real.shape[:-1], x.shape[:-1])
     real, x = real.expand(shape + (4,)), x.expand(shape + (3,))
     a, d = real[..., :1], real[..., 1:]
     norm2 = (real * real).sum(-1, keepdim=True).clamp_min(eps_for(real.dtype))

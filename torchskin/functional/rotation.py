@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import torch
 
-from .._utils import check_float, check_shape, eps_for
+from .._utils import broadcast_shapes, check_float, check_shape, eps_for
 
 __all__ = [
     "xyzw_to_wxyz",
@@ -119,7 +119,7 @@ def quaternion_apply(quaternions: torch.Tensor, points: torch.Tensor) -> torch.T
     """
     check_shape("quaternions", quaternions, ("...", 4))
     check_shape("points", points, ("...", 3))
-    batch = torch.broadcast_shapes(quaternions.shape[:-1], points.shape[:-1])
+    batch = broadcast_shapes(quaternions.shape[:-1], points.shape[:-1])
     w = quaternions[..., :1].expand(batch + (1,))
     u = quaternions[..., 1:].expand(batch + (3,))
     points = points.expand(batch + (3,))

@@ -47,7 +47,7 @@ from typing import NamedTuple
 
 import torch
 
-from .._utils import check_float, check_shape, eps_for
+from .._utils import broadcast_shapes, check_float, check_shape, eps_for
 from ..errors import ShapeError, SkeletonError
 from .bones import _check_forest, bone_segments
 from .rotation import polar_decomposition
@@ -457,7 +457,7 @@ def spline_skinning(
             f"the binding has shape {tuple(binding.chain.shape)} but `weights` "
             f"{tuple(weights.shape)}; bind with the influences of the weights"
         )
-    batch = torch.broadcast_shapes(transforms.shape[:-3], verts.shape[:-2])
+    batch = broadcast_shapes(transforms.shape[:-3], verts.shape[:-2])
     out = verts.new_zeros(batch + (weights.shape[0], 3)) * transforms.new_zeros(())
     on_curve = binding.chain >= 0
     # Only the pairs that contribute are evaluated: curve pairs, and rigid pairs of weight != 0.

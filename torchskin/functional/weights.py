@@ -10,7 +10,14 @@ from dataclasses import dataclass
 
 import torch
 
-from .._utils import check_finite, check_float, check_same_float, check_shape, checks_enabled
+from .._utils import (
+    broadcast_shapes,
+    check_finite,
+    check_float,
+    check_same_float,
+    check_shape,
+    checks_enabled,
+)
 from ..errors import DTypeError, ShapeError, WeightsError
 
 __all__ = [
@@ -104,7 +111,7 @@ def check_skinning_inputs(
     joints = check_shape("transforms", transforms, ("...", "J", 4, 4))["J"]
     check_same_float(verts=verts, weights=weights, transforms=transforms)
     try:
-        torch.broadcast_shapes(verts.shape[:-2], weights.shape[:-2], transforms.shape[:-3])
+        broadcast_shapes(verts.shape[:-2], weights.shape[:-2], transforms.shape[:-3])
     except RuntimeError:
         raise ShapeError(
             f"the batch dims of `verts` {tuple(verts.shape[:-2])}, `weights` "

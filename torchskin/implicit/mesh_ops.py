@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from .. import _kernels
-from .._utils import check_shape
+from .._utils import broadcast_shapes, check_shape
 from ..errors import ShapeError
 
 __all__ = [
@@ -337,7 +337,7 @@ def winding_number(
     check_shape("points", points, ("...", "P", 3))
     check_shape("vertices", vertices, ("...", "V", 3))
     check_shape("faces", faces, ("F", 3))
-    batch = torch.broadcast_shapes(points.shape[:-2], vertices.shape[:-2])
+    batch = broadcast_shapes(points.shape[:-2], vertices.shape[:-2])
     points = points.expand(*batch, *points.shape[-2:])
     tri = vertices.expand(*batch, *vertices.shape[-2:])[..., faces.long(), :]  # (..., F, 3, 3)
     # Corner coordinates as separate (..., 1, F) arrays: elementwise arithmetic on (..., p, F)
