@@ -48,6 +48,53 @@ static inline REAL SFX(hrbf_point)(const SFX(Field) *fd, int64_t k, const REAL q
     return th + pl[0] + pl[1] * x + pl[2] * y + pl[3] * z;
 }
 
+/* hrbf_point for two fields at once (their own unit points), the centre blocks interleaved:
+ * two independent chains of square roots and divisions keep the pipelines fuller. */
+static inline void SFX(hrbf_point2)(const SFX(Field) *fd, const int64_t k[2], const REAL q[2][3],
+                                    REAL value[2], REAL g[2][3])
+{
+    const int64_t N = fd->N;
+    const REAL tiny = fd->hrbf_tiny;
+    const REAL *s0 = fd->soa + k[0] * 7 * N, *s1 = fd->soa + k[1] * 7 * N;
+    REAL h0[CENTRE_BLOCK] = {0}, x0[CENTRE_BLOCK] = {0}, y0[CENTRE_BLOCK] = {0};
+    REAL z0[CENTRE_BLOCK] = {0}, h1[CENTRE_BLOCK] = {0}, x1[CENTRE_BLOCK] = {0};
+    REAL y1[CENTRE_BLOCK] = {0}, z1[CENTRE_BLOCK] = {0};
+    for (int64_t j0 = 0; j0 < N; j0 += CENTRE_BLOCK) {
+#pragma omp simd
+        for (int l = 0; l < CENTRE_BLOCK; ++l) {
+            int64_t j = j0 + l;
+            REAL dx = q[0][0] - s0[j], dy = q[0][1] - s0[N + j], dz = q[0][2] - s0[2 * N + j];
+            REAL r2 = dx * dx + dy * dy + dz * dz;
+            r2 = r2 > tiny ? r2 : tiny;
+            REAL r = SQRT(r2), al = s0[3 * N + j];
+            REAL bx = s0[4 * N + j], by = s0[5 * N + j], bz = s0[6 * N + j];
+            REAL bd = bx * dx + by * dy + bz * dz;
+            h0[l] += r * (r2 * al + 3 * bd);
+            REAL w = 3 * (r * al + bd / r), r3 = 3 * r;
+            x0[l] += w * dx + r3 * bx; y0[l] += w * dy + r3 * by; z0[l] += w * dz + r3 * bz;
+            REAL ex = q[1][0] - s1[j], ey = q[1][1] - s1[N + j], ez = q[1][2] - s1[2 * N + j];
+            REAL t2 = ex * ex + ey * ey + ez * ez;
+            t2 = t2 > tiny ? t2 : tiny;
+            REAL t = SQRT(t2), am = s1[3 * N + j];
+            REAL cx = s1[4 * N + j], cy = s1[5 * N + j], cz = s1[6 * N + j];
+            REAL ce = cx * ex + cy * ey + cz * ez;
+            h1[l] += t * (t2 * am + 3 * ce);
+            REAL u = 3 * (t * am + ce / t), t3 = 3 * t;
+            x1[l] += u * ex + t3 * cx; y1[l] += u * ey + t3 * cy; z1[l] += u * ez + t3 * cz;
+        }
+    }
+    REAL sums[2][4] = {{0, 0, 0, 0}, {0, 0, 0, 0}};
+    for (int l = 0; l < CENTRE_BLOCK; ++l) {
+        sums[0][0] += h0[l]; sums[0][1] += x0[l]; sums[0][2] += y0[l]; sums[0][3] += z0[l];
+        sums[1][0] += h1[l]; sums[1][1] += x1[l]; sums[1][2] += y1[l]; sums[1][3] += z1[l];
+    }
+    for (int f = 0; f < 2; ++f) {
+        const REAL *pl = fd->poly + 4 * k[f];
+        g[f][0] = sums[f][1] + pl[1]; g[f][1] = sums[f][2] + pl[2]; g[f][2] = sums[f][3] + pl[3];
+        value[f] = sums[f][0] + pl[0] + pl[1] * q[f][0] + pl[2] * q[f][1] + pl[3] * q[f][2];
+    }
+}
+
 /* HRBF values (F, M) and gradients (F, M, 3) of F fields at their own points (F, M, 3), for
  * torchskin.implicit.hrbf.hrbf_evaluate (centres as soa (F, 7, N), N padded as above). */
 void SFX(hrbf_eval)(int64_t F, int64_t M, int64_t N, const REAL *points, const REAL *soa,
@@ -94,16 +141,20 @@ typedef struct {
 } SFX(Candidate);
 
 /* fields.py (_pair_fields, compact_map): value and gradient of the candidate's field. */
-static inline REAL SFX(pair_value)(const SFX(Field) *fd, int64_t b, const SFX(Candidate) *c,
-                                   REAL g[3])
+static inline void SFX(unit_point)(const SFX(Field) *fd, const SFX(Candidate) *c, REAL q[3])
+{
+    const REAL *p = fd->params + c->k * FIELD_PARAMS;
+    for (int r = 0; r < 3; ++r) q[r] = (c->y[r] - p[9 + r]) / p[12];
+}
+
+/* The compact value and posed gradient of the candidate's field from its HRBF value hu and
+ * unit-coordinate gradient gu. */
+static inline REAL SFX(pair_finish)(const SFX(Field) *fd, int64_t b, const SFX(Candidate) *c,
+                                    REAL hu, const REAL gu[3], REAL g[3])
 {
     const REAL *P = fd->posed + (b * fd->F + c->k) * POSED_PARAMS;
     const REAL *p = fd->params + c->k * FIELD_PARAMS;
-    REAL scale = p[12], q[3], gu[3];
-    for (int r = 0; r < 3; ++r) q[r] = (c->y[r] - p[9 + r]) / scale;
-    REAL hu = fd->grid_index[c->k] >= 0 ? SFX(grid_point)(fd, c->k, q, gu)
-                                         : SFX(hrbf_point)(fd, c->k, q, gu);
-    REAL xr = hu * scale / p[6];
+    REAL xr = hu * p[12] / p[6];
     xr = xr < -1 ? -1 : (xr > 1 ? 1 : xr);
     REAL x2 = xr * xr;
     REAL tv = xr * (x2 * (-(REAL)(3.0 / 16.0) * x2 + (REAL)(5.0 / 8.0)) - (REAL)(15.0 / 16.0))
@@ -114,6 +165,17 @@ static inline REAL SFX(pair_value)(const SFX(Field) *fd, int64_t b, const SFX(Ca
     for (int r = 0; r < 3; ++r)                     /* A^-T grad in the rest frame */
         g[r] = P[r] * gr[0] + P[3 + r] * gr[1] + P[6 + r] * gr[2];
     return tv * c->wv;
+}
+
+/* fields.py (_pair_fields, compact_map): value and gradient of the candidate's field. */
+static inline REAL SFX(pair_value)(const SFX(Field) *fd, int64_t b, const SFX(Candidate) *c,
+                                   REAL g[3])
+{
+    REAL q[3], gu[3];
+    SFX(unit_point)(fd, c, q);
+    REAL hu = fd->grid_index[c->k] >= 0 ? SFX(grid_point)(fd, c->k, q, gu)
+                                         : SFX(hrbf_point)(fd, c->k, q, gu);
+    return SFX(pair_finish)(fd, b, c, hu, gu, g);
 }
 
 /* Candidates kept per point for the nearest-first order; beyond, fields are taken in order. */
@@ -172,13 +234,35 @@ static REAL SFX(field_point)(const SFX(Field) *fd, int64_t b, const REAL x[3], R
             best = value; best_k = k; g[0] = gk[0]; g[1] = gk[1]; g[2] = gk[2];
         }
     }
-    for (int i = 0; i < count; ++i) {
+    for (int i = 0; i < count;) {
         if (!overflow && list[i].wv < best) break;   /* value <= window < best from here on */
-        REAL value = SFX(pair_value)(fd, b, &list[i], gk);
-        if (value != value) { nan_seen = 1; continue; }
-        if (value > best || (value == best && best_k >= 0 && list[i].k < best_k)) {
-            best = value; best_k = list[i].k; g[0] = gk[0]; g[1] = gk[1]; g[2] = gk[2];
+        REAL values[2], grads[2][3];
+        int taken = 1;
+        if (i + 1 < count && fd->grid_index[list[i].k] < 0 && fd->grid_index[list[i + 1].k] < 0) {
+            /* two exact HRBFs together; the second result is dropped where the sequential
+             * order would have skipped it (its window below the best after the first) */
+            const int64_t ks[2] = {list[i].k, list[i + 1].k};
+            REAL q[2][3], hu[2], gu[2][3];
+            SFX(unit_point)(fd, &list[i], q[0]);
+            SFX(unit_point)(fd, &list[i + 1], q[1]);
+            SFX(hrbf_point2)(fd, ks, q, hu, gu);
+            values[0] = SFX(pair_finish)(fd, b, &list[i], hu[0], gu[0], grads[0]);
+            values[1] = SFX(pair_finish)(fd, b, &list[i + 1], hu[1], gu[1], grads[1]);
+            taken = 2;
+        } else {
+            values[0] = SFX(pair_value)(fd, b, &list[i], grads[0]);
         }
+        for (int t = 0; t < taken; ++t) {
+            const SFX(Candidate) *c = &list[i + t];
+            if (t > 0 && !overflow && c->wv < best) break;
+            REAL value = values[t];
+            if (value != value) { nan_seen = 1; continue; }
+            if (value > best || (value == best && best_k >= 0 && c->k < best_k)) {
+                best = value; best_k = c->k;
+                g[0] = grads[t][0]; g[1] = grads[t][1]; g[2] = grads[t][2];
+            }
+        }
+        i += taken;
     }
     return nan_seen ? (REAL)NAN : best;
 }
