@@ -101,9 +101,24 @@ void SFX(hrbf_eval)(int64_t F, int64_t M, int64_t N, const REAL *points, const R
                     const REAL *poly, REAL tiny, REAL *value, REAL *grad, int threads)
 {
     SFX(Field) fd = {F, N, 1, NULL, NULL, NULL, soa, poly, NULL, tiny, tiny};
+    const int64_t pairs = (M + 1) / 2;  /* two points of a field per call of hrbf_point2 */
 #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
-    for (int64_t fm = 0; fm < F * M; ++fm)
-        value[fm] = SFX(hrbf_point)(&fd, fm / M, points + 3 * fm, grad + 3 * fm);
+    for (int64_t fp = 0; fp < F * pairs; ++fp) {
+        int64_t f = fp / pairs, m = 2 * (fp % pairs), fm = f * M + m;
+        if (m + 1 == M) {
+            value[fm] = SFX(hrbf_point)(&fd, f, points + 3 * fm, grad + 3 * fm);
+            continue;
+        }
+        const int64_t ks[2] = {f, f};
+        REAL q[2][3], v[2], g[2][3];
+        for (int t = 0; t < 2; ++t)
+            for (int c = 0; c < 3; ++c) q[t][c] = points[3 * (fm + t) + c];
+        SFX(hrbf_point2)(&fd, ks, q, v, g);
+        for (int t = 0; t < 2; ++t) {
+            value[fm + t] = v[t];
+            for (int c = 0; c < 3; ++c) grad[3 * (fm + t) + c] = g[t][c];
+        }
+    }
 }
 
 /* fields.py, SkinningField._grid_pairs: trilinear [h, grad h] on field k's grid. */
