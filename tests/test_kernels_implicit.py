@@ -205,3 +205,22 @@ def test_fused_smoothing_equals_pytorch(rig) -> None:  # noqa: ANN001
     torch.testing.assert_close(fused[0], plain[0], rtol=0, atol=1e-13)
     torch.testing.assert_close(fused[1], plain[1], rtol=0, atol=1e-14)
     assert not torch.equal(fused[0], vertices)
+
+
+@pytest.mark.parametrize("count", [1, 7, 64])
+def test_hrbf_kernel_equals_pytorch_for_odd_and_even_point_counts(count: int) -> None:
+    from torchskin.implicit import HRBF, hrbf_evaluate
+
+    g = torch.Generator().manual_seed(count)
+    hrbf = HRBF(
+        torch.rand(3, 20, 3, generator=g, dtype=torch.float64),
+        torch.randn(3, 20, generator=g, dtype=torch.float64),
+        torch.randn(3, 20, 3, generator=g, dtype=torch.float64),
+        torch.randn(3, 4, generator=g, dtype=torch.float64),
+    )
+    points = torch.rand(3, count, 3, generator=g, dtype=torch.float64)
+    fused = hrbf_evaluate(points, hrbf)
+    with _kernels.use_kernels(False):
+        plain = hrbf_evaluate(points, hrbf, exact=True)
+    torch.testing.assert_close(fused[0], plain[0], rtol=0, atol=1e-12)
+    torch.testing.assert_close(fused[1], plain[1], rtol=0, atol=1e-12)
