@@ -224,3 +224,18 @@ def test_hrbf_kernel_equals_pytorch_for_odd_and_even_point_counts(count: int) ->
         plain = hrbf_evaluate(points, hrbf, exact=True)
     torch.testing.assert_close(fused[0], plain[0], rtol=0, atol=1e-12)
     torch.testing.assert_close(fused[1], plain[1], rtol=0, atol=1e-12)
+
+
+def test_fused_tables_follow_in_place_edits() -> None:
+    verts, faces, weights, indices, parents, joints = _tube(21, 12)
+    field = fit_skinning_field(verts, faces, weights, indices, parents, joints, seed=0)
+    transforms = _bend(POSES[:1])
+    points = verts[None] * 1.01
+    before = field.evaluate(points, transforms)[0]
+    with torch.no_grad():
+        field.radius.mul_(1.2)  # in place: the cached tables must be rebuilt
+    after = field.evaluate(points, transforms)[0]
+    with _kernels.use_kernels(False):
+        reference = field.evaluate(points, transforms)[0]
+    assert not torch.allclose(before, after)
+    torch.testing.assert_close(after, reference, rtol=0, atol=1e-12)

@@ -29,15 +29,19 @@ _MAX = operator_code("max")
 def field_tables(field, dtype: torch.dtype) -> dict:  # noqa: ANN001 - SkinningField
     """The field's static arrays for the kernels, in ``dtype``, cached on the field.
 
-    The cache is keyed by the buffers' identities and versions, so :meth:`build_grids` or an
-    in-place edit of a buffer rebuilds it.
+    The cache holds the buffers it was built from and their versions: a replaced buffer
+    (:meth:`build_grids`, ``.to()``) or an in-place edit rebuilds it.
     """
     names = ("centers", "alpha", "beta", "poly", "offset", "scale", "radius", "seg_start",
              "seg_end", "window", "grid_index", "grid_values", "grid_lo", "grid_hi")  # fmt: skip
-    key = (dtype, *((id(t := getattr(field, n)), t._version) for n in names))
+    buffers = [getattr(field, n) for n in names]
+    versions = [t._version for t in buffers]
     cache = field.__dict__.setdefault("_fused_tables", {})
-    if cache.get(dtype, (None,))[0] == key:
-        return cache[dtype][1]
+    if dtype in cache:
+        built_from, built_versions, tables = cache[dtype]
+        same = all(a is b for a, b in zip(built_from, buffers, strict=True))
+        if same and built_versions == versions:
+            return tables
 
     def cast(name: str) -> torch.Tensor:
         return getattr(field, name).to(dtype)
@@ -72,7 +76,7 @@ def field_tables(field, dtype: torch.dtype) -> dict:  # noqa: ANN001 - SkinningF
         "hrbf_tiny": eps_for(dtype, "tiny"),
         "tiny": torch.finfo(dtype).tiny,
     }
-    cache[dtype] = (key, tables)
+    cache[dtype] = (buffers, versions, tables)
     return tables
 
 
