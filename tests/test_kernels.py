@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pickle
+
 import pytest
 import torch
 
@@ -296,3 +298,22 @@ def test_dense_weights_take_the_kernels_and_match_the_functionals(pivot: str, ge
     assert_close(lbs(transforms), lbs_ref)
     assert_close(dqs(transforms), dqs_ref)
     assert lbs.weights.shape == (150, 9)  # the layer still reports its dense weights
+
+
+def test_loaded_state_dicts_rebuild_the_derived_tables(generator) -> None:
+    """The kernel tables and the compact matrix follow the loaded rest data, even when a
+    checkpoint lacks them (older versions) or carries stale ones."""
+    verts, weights, indices = _rig(30, 4, 3, torch.float32, generator)
+    other = _rig(30, 4, 3, torch.float32, generator)
+    transforms = _affine(2, 4, torch.float32, generator)
+    for make in (LinearBlendSkinning, DualQuaternionSkinning):
+        source = make(verts, weights, indices)
+        state = source.state_dict()
+        for name in ("kernel_indices", "kernel_weights", "compact_values", "compact_columns"):
+            state.pop(name, None)  # a checkpoint from before these tables
+        target = make(*other)  # built from other rest data: its tables are stale
+        target.load_state_dict(state, strict=False)
+        assert_close(target(transforms), source(transforms))
+        with _kernels.use_kernels(False):
+            assert_close(target(transforms), source(transforms))
+        assert_close(pickle.loads(pickle.dumps(source))(transforms), source(transforms))

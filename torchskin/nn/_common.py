@@ -33,3 +33,11 @@ def _skin_buffers(
     layer.register_buffer("rest_vertices", rest_vertices)
     layer.register_buffer("weights", weights)
     layer.register_buffer("indices", None if indices is None else torch.as_tensor(indices).long())
+
+
+def rederive_after_load(module: nn.Module, incompatible_keys: object) -> None:  # noqa: ARG001
+    """``load_state_dict`` post hook: derive a layer's tables from the rest data just loaded.
+
+    A module-level function (not a lambda), so the layers stay picklable.
+    """
+    module._derive_tables()

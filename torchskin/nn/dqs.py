@@ -17,7 +17,7 @@ from ..functional.dqs import (
     dual_quaternion_skinning,
 )
 from ..functional.weights import check_weights, nonzero_influences
-from ._common import _as_float_tensor
+from ._common import _as_float_tensor, rederive_after_load
 
 __all__ = ["DualQuaternionSkinning", "LinearDualQuaternionMix"]
 
@@ -76,18 +76,23 @@ class DualQuaternionSkinning(nn.Module):
             "bind_matrices",
             None if bind_matrices is None else _as_float_tensor(bind_matrices, weights.dtype),
         )
-        # Fixed rest data: the influences (dense weights: their non-zero entries in joint order,
-        # which keeps every pivot rule), the pivot joints and the index range, for the kernel.
+        self.num_joints = weights.shape[-1] if self.indices is None else None
+        for name in ("kernel_indices", "kernel_weights", "pivot_joints"):
+            self.register_buffer(name, None)
+        self._derive_tables()
+        # A loaded state dict brings its own rest data: derive the tables from it again.
+        self.register_load_state_dict_post_hook(rederive_after_load)
+
+    def _derive_tables(self) -> None:
+        """The kernel's influences (dense weights: their non-zero entries in joint order, which
+        keeps every pivot rule), the pivot joints and the index range."""
         if self.indices is None:
-            self.num_joints = weights.shape[-1]
-            full, values = nonzero_influences(weights)
+            full, values = nonzero_influences(self.weights)
         else:
-            self.num_joints = None
-            full, values = self.indices, weights
-        self.register_buffer("kernel_indices", full)
-        self.register_buffer("kernel_weights", values)
-        pivots = None if pivot == "running" else _pivot_joints(values, full, pivot)
-        self.register_buffer("pivot_joints", pivots)
+            full, values = self.indices, self.weights
+        self.kernel_indices, self.kernel_weights = full, values
+        pivots = None if self.pivot == "running" else _pivot_joints(values, full, self.pivot)
+        self.pivot_joints = pivots
         self.max_joint_index = int(full.max()) if full.numel() else -1
 
     def _kernel_forward(self, transforms: torch.Tensor) -> torch.Tensor | None:

@@ -16,7 +16,7 @@ from ..functional.lbs import (
     skinning_matrix,
 )
 from ..functional.weights import check_weights, nonzero_influences
-from ._common import _as_float_tensor
+from ._common import _as_float_tensor, rederive_after_load
 
 __all__ = ["LinearBlendSkinning", "GeneralLinearSkinning"]
 
@@ -71,18 +71,8 @@ class LinearBlendSkinning(nn.Module):
             self.indices = None
             self.num_joints = weights.shape[-1]
         self.learnable_weights = learnable_weights
-        compact = (None, None)
-        sparse = (None, None)
-        if not learnable_weights:
-            # Fixed rest data: the influences (dense weights: their non-zero entries, in joint
-            # order) and the compact matrix are built once; each call is one product.
-            sparse = (self.indices, weights) if indices is not None else nonzero_influences(weights)
-            compact = compact_coefficients(rest_vertices, sparse[1], sparse[0])
-            self.max_joint_index = int(sparse[0].max()) if sparse[0].numel() else -1
-        self.register_buffer("kernel_indices", sparse[0])
-        self.register_buffer("kernel_weights", sparse[1])
-        self.register_buffer("compact_values", compact[0])
-        self.register_buffer("compact_columns", compact[1])
+        for name in ("kernel_indices", "kernel_weights", "compact_values", "compact_columns"):
+            self.register_buffer(name, None)
         if learnable_weights:
             support = weights > 0
             if not bool(support.any(-1).all()):
@@ -93,6 +83,22 @@ class LinearBlendSkinning(nn.Module):
             self.weight_logits = nn.Parameter(logits)
         else:
             self.register_buffer("fixed_weights", weights)
+            self._derive_tables()
+            # A loaded state dict brings its own rest data: derive the tables from it again.
+            self.register_load_state_dict_post_hook(rederive_after_load)
+
+    def _derive_tables(self) -> None:
+        """The fixed-weight tables: the influences (dense weights: their non-zero entries, in
+        joint order) for the kernels, and the compact matrix for the PyTorch path."""
+        if self.indices is not None:
+            indices, weights = self.indices, self.fixed_weights
+        else:
+            indices, weights = nonzero_influences(self.fixed_weights)
+        self.kernel_indices, self.kernel_weights = indices, weights
+        self.compact_values, self.compact_columns = compact_coefficients(
+            self.rest_vertices, weights, indices
+        )
+        self.max_joint_index = int(indices.max()) if indices.numel() else -1
 
     @property
     def weights(self) -> torch.Tensor:
