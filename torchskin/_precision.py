@@ -71,7 +71,9 @@ def needs_upcast(*tensors: Any) -> bool:
             if tensor.dtype in LOW_PRECISION:
                 return True
             first = tensor if first is None else first
-    return first is not None and _autocast_on(first.device.type)
+    if first is None:
+        return False
+    return _autocast_on("cpu" if first.is_cpu else first.device.type)
 
 
 def run_upcast(fn: Callable[..., Any], *args: Any, agree: int | None = None, **kwargs: Any) -> Any:

@@ -234,14 +234,15 @@ def available(*tensors: torch.Tensor) -> bool:
     """Whether the fused kernels can replace the PyTorch path for these tensors."""
     if not _ENABLED[0] or _in_transform():
         return False
-    for tensor in tensors:
-        if tensor.device.type != "cpu":
+    for tensor in tensors:  # is_cpu, not .device: a one-pose call is ~70 us, each check counts
+        if not tensor.is_cpu:
             return False
-        if tensor.dtype.is_floating_point and tensor.dtype not in (torch.float32, torch.float64):
+        if tensor.dtype.is_floating_point and tensor.dtype not in _KERNEL_FLOATS:
             return False
     return _library() is not None
 
 
+_KERNEL_FLOATS = (torch.float32, torch.float64)
 # Outputs from this size on ask for transparent huge pages (see advise_huge_pages in the C file).
 _HUGE_OUTPUT_BYTES = 16 << 20
 
