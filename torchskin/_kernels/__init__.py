@@ -138,7 +138,7 @@ def _declare(library: ctypes.CDLL) -> None:
         getattr(library, f"dqs_forward_{suffix}").argtypes = (
             [i64] * 5 + [ptr] * 4 + [cint] + [ptr] * 2 + [real] + [ptr] + [cint]
         )
-        getattr(library, f"dqs_bone_terms_{suffix}").argtypes = [i64] * 3 + [ptr] * 3 + [cint]
+        getattr(library, f"dqs_bone_terms_{suffix}").argtypes = [i64] * 3 + [ptr] * 3 + [cint] * 2
         getattr(library, f"dqs_forward_few_{suffix}").argtypes = (
             [i64] * 4 + [ptr] * 4 + [cint] + [ptr] * 2 + [real] + [ptr] + [cint]
         )
@@ -461,6 +461,7 @@ def dqs_forward(
             real_t.data_ptr(),
             dual_t.data_ptr(),
             int(few),
+            _threads(poses * joints * 400),  # a polar decomposition is a few hundred flops
         )
         # Rigid bones to rounding (A - R ~ 0): G_j is its translation column, 4 of 16 entries.
         if offset <= _RIGID_ROUNDING * torch.finfo(verts.dtype).eps:

@@ -622,11 +622,13 @@ static double bone_terms_one(const double *m, double q[4], double g[16])
  * rounding, the G_j reduce to their translation column and the rigid kernel applies. */
 #define BONE_TERMS(NAME, REAL)                                                                    \
 double NAME(int64_t B, int64_t J, int64_t pw, const REAL *transforms, REAL *real, REAL *dual,     \
-            int pose_major)                                                                        \
+            int pose_major, int threads)                                                           \
 {                                                                                                 \
     double offset = 0, size = 0;                                                                  \
-    for (int64_t b = 0; b < B; ++b)                                                               \
-        for (int64_t j = 0; j < J; ++j) {                                                         \
+    _Pragma("omp parallel for schedule(static) reduction(max:offset, size) num_threads(threads) if(threads > 1)") \
+    for (int64_t bj = 0; bj < B * J; ++bj) {                                                      \
+        int64_t b = bj / J, j = bj % J;                                                           \
+        {                                                                                         \
             double m[16], q[4], g[16];                                                            \
             for (int i = 0; i < 16; ++i) m[i] = transforms[(b * J + j) * 16 + i];                 \
             for (int i = 0; i < 11; ++i)                                                          \
@@ -640,6 +642,7 @@ double NAME(int64_t B, int64_t J, int64_t pw, const REAL *transforms, REAL *real
                 dual[pose_major ? (b * J + j) * 16 + i                                            \
                                : (((b / pw) * J + j) * 16 + i) * pw + b % pw] = (REAL)g[i];       \
         }                                                                                         \
+    }                                                                                             \
     return size > 0 ? offset / size : offset;                                                     \
 }
 
