@@ -13,6 +13,24 @@ typedef struct {
     REAL tiny;                  /* finfo(dtype).tiny (fields.py, projection.py) */
 } SFX(Field);
 
+/* hrbf.py, _evaluate_chunk_direct, one centre j of the table s (7, N) at (X, Y, Z), with
+ * d = x - c_j, r = max(|d|, sqrt(tiny)):  h += r (alpha_j r^2 + 3 beta_j . d),
+ * grad += 3 (alpha_j r + (beta_j . d) / r) d + 3 r beta_j. Needs `tiny` in scope. */
+#ifndef HRBF_TERM
+#define HRBF_TERM(s, N, j, X, Y, Z, H, GX, GY, GZ)                                                \
+    do {                                                                                          \
+        REAL dx_ = (X) - (s)[j], dy_ = (Y) - (s)[(N) + (j)], dz_ = (Z) - (s)[2 * (N) + (j)];     \
+        REAL r2_ = dx_ * dx_ + dy_ * dy_ + dz_ * dz_;                                             \
+        r2_ = r2_ > tiny ? r2_ : tiny;                                                            \
+        REAL r_ = SQRT(r2_), al_ = (s)[3 * (N) + (j)];                                           \
+        REAL bx_ = (s)[4 * (N) + (j)], by_ = (s)[5 * (N) + (j)], bz_ = (s)[6 * (N) + (j)];       \
+        REAL bd_ = bx_ * dx_ + by_ * dy_ + bz_ * dz_;                                             \
+        (H) += r_ * (r2_ * al_ + 3 * bd_);                                                        \
+        REAL w_ = 3 * (r_ * al_ + bd_ / r_), r3_ = 3 * r_;                                        \
+        (GX) += w_ * dx_ + r3_ * bx_; (GY) += w_ * dy_ + r3_ * by_; (GZ) += w_ * dz_ + r3_ * bz_; \
+    } while (0)
+#endif
+
 /* hrbf.py, _evaluate_chunk_direct: value and unit-coordinate gradient of field k at q. N is a
  * multiple of CENTRE_BLOCK (padding centres have zero coefficients and add exactly 0), so the
  * loop runs in full SIMD blocks with per-lane partial sums. */
@@ -21,26 +39,13 @@ static inline REAL SFX(hrbf_point)(const SFX(Field) *fd, int64_t k, const REAL q
 {
     const int64_t N = fd->N;
     const REAL *s = fd->soa + k * 7 * N, *pl = fd->poly + 4 * k;
-    const REAL *cx = s, *cy = s + N, *cz = s + 2 * N, *al = s + 3 * N;
-    const REAL *bx = s + 4 * N, *by = s + 5 * N, *bz = s + 6 * N;
     const REAL x = q[0], y = q[1], z = q[2], tiny = fd->hrbf_tiny;
     REAL h[CENTRE_BLOCK] = {0}, gx[CENTRE_BLOCK] = {0}, gy[CENTRE_BLOCK] = {0};
     REAL gz[CENTRE_BLOCK] = {0};
     for (int64_t j0 = 0; j0 < N; j0 += CENTRE_BLOCK) {
 #pragma omp simd
-        for (int l = 0; l < CENTRE_BLOCK; ++l) {
-            int64_t j = j0 + l;
-            REAL dx = x - cx[j], dy = y - cy[j], dz = z - cz[j];
-            REAL r2 = dx * dx + dy * dy + dz * dz;
-            r2 = r2 > tiny ? r2 : tiny;
-            REAL r = SQRT(r2);
-            REAL bd = bx[j] * dx + by[j] * dy + bz[j] * dz;
-            h[l] += r * (r2 * al[j] + 3 * bd);
-            REAL w = 3 * (r * al[j] + bd / r), r3 = 3 * r;
-            gx[l] += w * dx + r3 * bx[j];
-            gy[l] += w * dy + r3 * by[j];
-            gz[l] += w * dz + r3 * bz[j];
-        }
+        for (int l = 0; l < CENTRE_BLOCK; ++l)
+            HRBF_TERM(s, N, j0 + l, x, y, z, h[l], gx[l], gy[l], gz[l]);
     }
     REAL th = 0, tx = 0, ty = 0, tz = 0;
     for (int l = 0; l < CENTRE_BLOCK; ++l) { th += h[l]; tx += gx[l]; ty += gy[l]; tz += gz[l]; }
@@ -62,25 +67,8 @@ static inline void SFX(hrbf_point2)(const SFX(Field) *fd, const int64_t k[2], co
     for (int64_t j0 = 0; j0 < N; j0 += CENTRE_BLOCK) {
 #pragma omp simd
         for (int l = 0; l < CENTRE_BLOCK; ++l) {
-            int64_t j = j0 + l;
-            REAL dx = q[0][0] - s0[j], dy = q[0][1] - s0[N + j], dz = q[0][2] - s0[2 * N + j];
-            REAL r2 = dx * dx + dy * dy + dz * dz;
-            r2 = r2 > tiny ? r2 : tiny;
-            REAL r = SQRT(r2), al = s0[3 * N + j];
-            REAL bx = s0[4 * N + j], by = s0[5 * N + j], bz = s0[6 * N + j];
-            REAL bd = bx * dx + by * dy + bz * dz;
-            h0[l] += r * (r2 * al + 3 * bd);
-            REAL w = 3 * (r * al + bd / r), r3 = 3 * r;
-            x0[l] += w * dx + r3 * bx; y0[l] += w * dy + r3 * by; z0[l] += w * dz + r3 * bz;
-            REAL ex = q[1][0] - s1[j], ey = q[1][1] - s1[N + j], ez = q[1][2] - s1[2 * N + j];
-            REAL t2 = ex * ex + ey * ey + ez * ez;
-            t2 = t2 > tiny ? t2 : tiny;
-            REAL t = SQRT(t2), am = s1[3 * N + j];
-            REAL cx = s1[4 * N + j], cy = s1[5 * N + j], cz = s1[6 * N + j];
-            REAL ce = cx * ex + cy * ey + cz * ez;
-            h1[l] += t * (t2 * am + 3 * ce);
-            REAL u = 3 * (t * am + ce / t), t3 = 3 * t;
-            x1[l] += u * ex + t3 * cx; y1[l] += u * ey + t3 * cy; z1[l] += u * ez + t3 * cz;
+            HRBF_TERM(s0, N, j0 + l, q[0][0], q[0][1], q[0][2], h0[l], x0[l], y0[l], z0[l]);
+            HRBF_TERM(s1, N, j0 + l, q[1][0], q[1][1], q[1][2], h1[l], x1[l], y1[l], z1[l]);
         }
     }
     REAL sums[2][4] = {{0, 0, 0, 0}, {0, 0, 0, 0}};

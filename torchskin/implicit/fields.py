@@ -252,6 +252,29 @@ class SkinningField(torch.nn.Module):
         shift = (inverse @ frames[..., :3, 3:]).squeeze(-1)  # (B, F, 3)
         return local - shift[:, :, None, :], inverse
 
+    def _posed_bones(
+        self, transforms: torch.Tensor, dtype: torch.dtype
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Each field's posed frame: ``A^-1 (B, F, 3, 3)`` and ``shift (B, F, 3)`` with
+        ``y = A^-1 x - shift`` (differentiable), and the bounding sphere of its support capsule,
+        ``middle (B, F, 3)`` (the posed middle of the segment) and ``reach (B, F)`` =
+        ``(|e - s| / 2 + b R) * ||A||_F`` (the Frobenius norm bounds the spectral one, without
+        an SVD), slightly enlarged for round-off."""
+        frames = transforms.to(dtype)[:, self.bones]  # (B, F, 4, 4)
+        linear = frames[..., :3, :3]
+        inverse = self._inverse(linear)
+        shift = (inverse @ frames[..., :3, 3:]).squeeze(-1)
+        start, end = self.seg_start.to(dtype), self.seg_end.to(dtype)
+        radius, window = self.radius.to(dtype), self.window.to(dtype)
+        with torch.no_grad():
+            linear = linear.detach()
+            middle = (linear @ ((start + end) / 2)[None, :, :, None]).squeeze(-1)
+            middle = middle + frames[..., :3, 3].detach()
+            stretch = torch.linalg.matrix_norm(linear)
+            reach = ((end - start).norm(dim=-1) / 2 + window[1] * radius) * stretch
+            reach = reach * (1 + 1e-6) + 1e-12
+        return inverse, shift, middle, reach
+
     def _hrbf(self, q: torch.Tensor, select: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
         """HRBF value and unit-coordinate gradient at unit points ``q (F', M, 3)``."""
         dtype = q.dtype
@@ -348,8 +371,8 @@ class SkinningField(torch.nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Only the (point, field) pairs inside the field's support capsule.
 
-        Candidates come from the posed bounding sphere of each capsule (centred on the posed
-        middle of the segment, radius ``(|e - s| / 2 + b R) * ||A||_2``), then the rest-frame
+        Candidates come from the posed bounding sphere of each capsule (:meth:`_posed_bones`),
+        then the rest-frame
         distance to the segment keeps those within ``b R``; all other pairs are exactly 0.
         The HRBFs are evaluated per bone on its pairs (matrix form), or per pair in the exact
         form with :attr:`exact`.
@@ -357,18 +380,10 @@ class SkinningField(torch.nn.Module):
         batch, count = points.shape[:2]
         fields = self.num_fields
         dtype = points.dtype
-        frames = transforms[:, self.bones]  # (B, F, 4, 4)
-        linear = frames[..., :3, :3]
-        inverse = self._inverse(linear)  # (B, F, 3, 3)
-        shift = (inverse @ frames[..., :3, 3:]).squeeze(-1)  # (B, F, 3): y = A^-1 x - shift
+        inverse, shift, middle, reach = self._posed_bones(transforms, dtype)
         start, end = self.seg_start.to(dtype), self.seg_end.to(dtype)
         radius, window = self.radius.to(dtype), self.window.to(dtype)
         with torch.no_grad():
-            middle = (linear @ ((start + end) / 2)[None, :, :, None]).squeeze(-1)
-            middle = middle + frames[..., :3, 3]  # (B, F, 3)
-            stretch = torch.linalg.matrix_norm(linear.detach(), ord=2)  # (B, F)
-            reach = ((end - start).norm(dim=-1) / 2 + window[1] * radius) * stretch
-            reach = reach * (1 + 1e-6) + 1e-12
             near = torch.cdist(points.detach(), middle) < reach[:, None, :]  # (B, P, F)
             b, p, k = near.nonzero(as_tuple=True)
         value = points.new_zeros(batch, count, fields)

@@ -81,20 +81,9 @@ def field_tables(field, dtype: torch.dtype) -> dict:  # noqa: ANN001 - SkinningF
 
 
 def _posed_table(field, transforms: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:  # noqa: ANN001
-    """``(B, F, 16)``: ``A^-1``, ``shift``, the posed capsule middle and its squared reach, as
-    :meth:`SkinningField._pair_fields` forms them (the reach from the Frobenius norm)."""
-    frames = transforms.to(dtype)[:, field.bones]  # (B, F, 4, 4)
-    linear = frames[..., :3, :3]
-    inverse = field._inverse(linear)
-    shift = (inverse @ frames[..., :3, 3:]).squeeze(-1)
-    start, end = field.seg_start.to(dtype), field.seg_end.to(dtype)
-    radius, window = field.radius.to(dtype), field.window.to(dtype)
-    middle = (linear @ ((start + end) / 2)[None, :, :, None]).squeeze(-1) + frames[..., :3, 3]
-    # The Frobenius norm bounds the spectral one (SkinningField's): a looser sphere, the same
-    # pairs after the capsule test, and no SVD per call.
-    stretch = torch.linalg.matrix_norm(linear)
-    reach = ((end - start).norm(dim=-1) / 2 + window[1] * radius) * stretch
-    reach = reach * (1 + 1e-6) + 1e-12
+    """``(B, F, 16)``: ``A^-1``, ``shift``, the capsule sphere's middle and squared reach
+    (:meth:`SkinningField._posed_bones`)."""
+    inverse, shift, middle, reach = field._posed_bones(transforms, dtype)
     return torch.cat([inverse.flatten(-2), shift, middle, (reach * reach)[..., None]], -1)
 
 
