@@ -23,13 +23,13 @@ pytestmark = pytest.mark.skipif(
 BONES = 4
 
 
-def _tube(rings: int = 41, segments: int = 16) -> tuple[torch.Tensor, ...]:
-    """A closed-ended tube along x in [0, BONES], radius 0.3, one bone per unit, soft weights."""
-    x = torch.linspace(0.0, float(BONES), rings, dtype=torch.float64)
+def _tube(rings: int = 41, segments: int = 16, bones: int = BONES) -> tuple[torch.Tensor, ...]:
+    """A closed-ended tube along x in [0, bones], radius 0.3, one bone per unit, soft weights."""
+    x = torch.linspace(0.0, float(bones), rings, dtype=torch.float64)
     angle = 2 * math.pi * torch.arange(segments, dtype=torch.float64) / segments
     xs, ang = torch.meshgrid(x, angle, indexing="ij")
     side = torch.stack([xs, 0.3 * torch.cos(ang), 0.3 * torch.sin(ang)], -1).reshape(-1, 3)
-    caps = torch.tensor([[0.0, 0, 0], [float(BONES), 0, 0]], dtype=torch.float64)
+    caps = torch.tensor([[0.0, 0, 0], [float(bones), 0, 0]], dtype=torch.float64)
     verts = torch.cat([side, caps])
     i = torch.arange(rings - 1)[:, None]
     j = torch.arange(segments)[None, :]
@@ -42,24 +42,26 @@ def _tube(rings: int = 41, segments: int = 16) -> tuple[torch.Tensor, ...]:
     cap0 = torch.stack([torch.full_like(ring0, start), (ring0 + 1) % segments, ring0], -1)
     cap1 = torch.stack([torch.full_like(ring0, end), last, last.roll(-1)], -1)
     faces = torch.cat([faces, cap0, cap1])
-    centres = torch.arange(BONES, dtype=torch.float64) + 0.5
+    centres = torch.arange(bones, dtype=torch.float64) + 0.5
     logits = -((verts[:, :1] - centres) ** 2) / 0.08
     weights = torch.softmax(logits, dim=1)
     top = weights.topk(2, dim=1)
     w = top.values / top.values.sum(1, keepdim=True)
-    parents = torch.arange(BONES) - 1
-    joints = torch.stack([torch.arange(BONES, dtype=torch.float64),
-                          torch.zeros(BONES, dtype=torch.float64),
-                          torch.zeros(BONES, dtype=torch.float64)], 1)  # fmt: skip
+    parents = torch.arange(bones) - 1
+    joints = torch.stack([torch.arange(bones, dtype=torch.float64),
+                          torch.zeros(bones, dtype=torch.float64),
+                          torch.zeros(bones, dtype=torch.float64)], 1)  # fmt: skip
     return verts, faces, w, top.indices, parents, joints
 
 
 def _bend(angles: list[list[float]], dtype: torch.dtype = torch.float64) -> torch.Tensor:
-    """``(B, BONES, 4, 4)``: joint j (at x = j) turned about z by angles[b][j - 1], chained."""
-    out = torch.eye(4, dtype=torch.float64).repeat(len(angles), BONES, 1, 1)
+    """``(B, bones, 4, 4)``: joint j (at x = j) turned about z by angles[b][j - 1], chained;
+    ``bones = len(angles[0]) + 1``."""
+    bones = len(angles[0]) + 1
+    out = torch.eye(4, dtype=torch.float64).repeat(len(angles), bones, 1, 1)
     for b, row in enumerate(angles):
         world = torch.eye(4, dtype=torch.float64)
-        for j in range(1, BONES):
+        for j in range(1, bones):
             c, s = math.cos(row[j - 1]), math.sin(row[j - 1])
             local = torch.eye(4, dtype=torch.float64)
             local[:2, :2] = torch.tensor([[c, -s], [s, c]], dtype=torch.float64)
@@ -163,6 +165,32 @@ def test_fused_field_with_grids_equals_the_grid_lookup() -> None:
     torch.testing.assert_close(
         field.evaluate(points, transforms)[0], reference[0], atol=1e-12, rtol=0
     )
+
+
+def test_more_fields_than_one_bone_block() -> None:
+    """18 fields: the capsule test runs over two blocks of 16 bones, the second one padded."""
+    bones = 18
+    verts, faces, weights, indices, parents, joints = _tube(73, 10, bones)
+    rig_ = implicit_rig(verts, faces, weights, indices, parents, joints, seed=0)
+    angles = [[0.35 * math.sin(j) for j in range(1, bones)]]
+    transforms = _bend(angles)
+    g = torch.Generator().manual_seed(1)
+    base = linear_blend_skinning(rig_.rest, weights, transforms, indices)
+    points = base + 0.3 * torch.randn(base.shape, generator=g, dtype=torch.float64)
+    field = rig_.field
+    values, grads = fused_field(field, points, transforms)(points)
+    with _kernels.use_kernels(False):
+        ref_v, ref_g = field.evaluate(points, transforms)
+    assert bool((values == 0).any()) and bool((values > 0.5).any())  # outside and inside
+    touched = field.bone_values(points, transforms)[0] > 0
+    assert bool(touched[:, :16].any()) and bool(touched[:, 16:].any())
+    torch.testing.assert_close(values, ref_v, rtol=0, atol=1e-12)
+    torch.testing.assert_close(grads, ref_g, rtol=0, atol=1e-10)
+    fused = implicit_skinning(rig_, base, transforms)
+    with _kernels.use_kernels(False):
+        plain = implicit_skinning(rig_, base, transforms)
+    torch.testing.assert_close(fused[0], plain[0], rtol=0, atol=1e-10)
+    assert torch.equal(fused[1].status, plain[1].status)
 
 
 def test_non_max_operators_take_the_pytorch_path() -> None:

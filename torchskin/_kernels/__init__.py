@@ -170,7 +170,7 @@ def _declare(library: ctypes.CDLL) -> None:
         getattr(library, f"implicit_field_{suffix}").argtypes = (
             [i64] * 5 + [ptr] * 6 + [real] * 2 + [ptr] * 3 + [cint]
         )
-        getattr(library, f"implicit_field_{suffix}").restype = None
+        getattr(library, f"implicit_field_{suffix}").restype = cint
         getattr(library, f"implicit_project_{suffix}").argtypes = (
             [i64] * 6 + [ptr] * 6 + [real] + [ptr] * 12 + [cint]
         )
@@ -326,7 +326,7 @@ class _FusedLBS(torch.autograd.Function):
             out = _empty_output((poses, count, 3), verts.dtype)
         dims: tuple[int, ...] = (count, k, joints, poses)
         if poses < _FEW_POSES:
-            affine = transforms[:, :, :3, :].contiguous()  # (B, J, 12)
+            affine = transforms.contiguous()  # (B, J, 4, 4): the kernel reads the 3x4 part
             kernel = "lbs_forward_few"
         else:
             affine = _pose_minor_affine(transforms)  # (blocks, J, 12, width)
@@ -585,12 +585,12 @@ def implicit_field(
     grad = torch.empty((batch, count, 3), dtype=points.dtype)
     fields, centres = tables["soa"].shape[0], tables["soa"].shape[2]
     keep = (points, posed)  # held by name: ctypes gets raw pointers
-    getattr(_library(), f"implicit_field_{_suffix(points.dtype)}")(
+    code = getattr(_library(), f"implicit_field_{_suffix(points.dtype)}")(
         batch,
         count,
         fields,
         centres,
-        tables["grids"].shape[-1],
+        tables["grids"].shape[-2],
         tables["params"].data_ptr(),
         posed.data_ptr(),
         tables["grid_index"].data_ptr(),
@@ -605,6 +605,8 @@ def implicit_field(
         _threads(batch * count * fields * 64),
     )
     del keep
+    if code != 0:
+        raise MemoryError("implicit_field: out of memory for the bone table")
     return value, grad
 
 
@@ -663,7 +665,7 @@ def implicit_project(
         count,
         fields,
         centres,
-        tables["grids"].shape[-1],
+        tables["grids"].shape[-2],
         width,
         tables["params"].data_ptr(),
         posed.data_ptr(),

@@ -27,6 +27,9 @@
  *   shift), 12-14 posed middle of the capsule, 15 squared reach of its bounding sphere. */
 #define FIELD_PARAMS 19
 #define POSED_PARAMS 16
+/* The capsule test runs over blocks of BONE_BLOCK bones, BONE_ROWS numbers each (bone_table). */
+#define BONE_BLOCK 16
+#define BONE_ROWS 20
 
 /* Options of the projection, doubles: step, tolerance, cos(contact angle), relax exponent,
  * min gradient, divergence, tiny. Flags, int64: iterations, relax (0/1), rollback (0 none,

@@ -8,7 +8,9 @@ typedef struct {
     const int64_t *grid_index;  /* (F,) grid of each field, -1 for the exact HRBF */
     const REAL *soa;            /* (F, 7, N) cx, cy, cz, alpha, bx, by, bz */
     const REAL *poly;           /* (F, 4) */
-    const REAL *grids;          /* (G, 4, n, n, n) [h, dh/dq] */
+    const REAL *grids;          /* (G, n, n, n, 4) [h, dh/dq] per node */
+    const REAL *bones;          /* (B, BONE_ROWS, Fp) the capsule test's data, bones in lanes */
+    int64_t Fp;                 /* F rounded up to BONE_BLOCK */
     REAL hrbf_tiny;             /* floor of r^2 in the HRBF (hrbf.py) */
     REAL tiny;                  /* finfo(dtype).tiny (fields.py, projection.py) */
 } SFX(Field);
@@ -88,7 +90,8 @@ static inline void SFX(hrbf_point2)(const SFX(Field) *fd, const int64_t k[2], co
 void SFX(hrbf_eval)(int64_t F, int64_t M, int64_t N, const REAL *points, const REAL *soa,
                     const REAL *poly, REAL tiny, REAL *value, REAL *grad, int threads)
 {
-    SFX(Field) fd = {F, N, 1, NULL, NULL, NULL, soa, poly, NULL, tiny, tiny};
+    SFX(Field) fd = {.F = F, .N = N, .n = 1, .soa = soa, .poly = poly, .hrbf_tiny = tiny,
+                     .tiny = tiny};
     const int64_t pairs = (M + 1) / 2;  /* two points of a field per call of hrbf_point2 */
 #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
     for (int64_t fp = 0; fp < F * pairs; ++fp) {
@@ -109,7 +112,13 @@ void SFX(hrbf_eval)(int64_t F, int64_t M, int64_t N, const REAL *points, const R
     }
 }
 
-/* fields.py, SkinningField._grid_pairs: trilinear [h, grad h] on field k's grid. */
+/* A grid node's four channels as one vector (GCC/clang vector extension, any target). */
+typedef REAL SFX(Vec4) __attribute__((vector_size(4 * sizeof(REAL))));
+
+/* fields.py, SkinningField._grid_pairs: trilinear [h, grad h] on field k's grid. The grids are
+ * stored node-major, (G, n, n, n, 4): a node's four channels share one 16- or 32-byte load and
+ * the two nodes along the last axis are adjacent, so a lookup touches about four cache lines
+ * instead of 32 (channel-major grids were slower than the exact HRBF at 64^3). */
 static inline REAL SFX(grid_point)(const SFX(Field) *fd, int64_t k, const REAL q[3], REAL g[3])
 {
     const int64_t n = fd->n;
@@ -120,18 +129,20 @@ static inline REAL SFX(grid_point)(const SFX(Field) *fd, int64_t k, const REAL q
     for (int c = 0; c < 3; ++c) {
         REAL u = (q[c] - p[13 + c]) / (p[16 + c] - p[13 + c]);
         u = (u < 0 ? 0 : (u > 1 ? 1 : u)) * (REAL)(n - 1);
-        int64_t i = (int64_t)floor((double)u);
-        i = i < 0 ? 0 : (i > n - 2 ? n - 2 : i);
+        int64_t i = (int64_t)u;                     /* u >= 0 (never NaN: capsule test) */
+        i = i > n - 2 ? n - 2 : i;
         cell[c] = i;
         frac[c] = u - (REAL)i;
     }
-    REAL out[4] = {0, 0, 0, 0};
+    SFX(Vec4) out = {0, 0, 0, 0};
+    const REAL *base = table + 4 * ((cell[0] * n + cell[1]) * n + cell[2]);
     for (int corner = 0; corner < 8; ++corner) {
         int o0 = (corner >> 2) & 1, o1 = (corner >> 1) & 1, o2 = corner & 1;
         REAL w = (o0 ? frac[0] : 1 - frac[0]) * (o1 ? frac[1] : 1 - frac[1]);
         w = w * (o2 ? frac[2] : 1 - frac[2]);
-        int64_t flat = ((cell[0] + o0) * n + (cell[1] + o1)) * n + (cell[2] + o2);
-        for (int c = 0; c < 4; ++c) out[c] = out[c] + w * table[c * n * n * n + flat];
+        SFX(Vec4) node;
+        memcpy(&node, base + 4 * ((o0 * n + o1) * n + o2), sizeof node);
+        out = out + w * node;
     }
     g[0] = out[1]; g[1] = out[2]; g[2] = out[3];
     return out[0];
@@ -181,6 +192,45 @@ static inline REAL SFX(pair_value)(const SFX(Field) *fd, int64_t b, const SFX(Ca
     return SFX(pair_finish)(fd, b, c, hu, gu, g);
 }
 
+static inline SFX(Field) SFX(field_data)(int64_t F, int64_t N, int64_t n, const REAL *params,
+                                         const REAL *posed, const int64_t *grid_index,
+                                         const REAL *soa, const REAL *poly, const REAL *grids,
+                                         REAL hrbf_tiny, REAL tiny)
+{
+    SFX(Field) fd = {.F = F, .N = N, .n = n, .params = params, .posed = posed,
+                     .grid_index = grid_index, .soa = soa, .poly = poly, .grids = grids,
+                     .Fp = (F + BONE_BLOCK - 1) / BONE_BLOCK * BONE_BLOCK,
+                     .hrbf_tiny = hrbf_tiny, .tiny = tiny};
+    return fd;
+}
+
+/* The capsule test's data of every pose, bones in lanes (B, BONE_ROWS, Fp): rows 0-8 A^-1, 9-11
+ * shift, 12-14 segment start, 15-17 segment axis, 18 its squared length, 19 the outer radius
+ * b R (-1 for padding bones, which no point is inside). NULL when out of memory. */
+static REAL *SFX(bone_table)(const SFX(Field) *fd, int64_t B)
+{
+    const int64_t F = fd->F, Fp = fd->Fp;
+    REAL *table = (REAL *)malloc(sizeof(REAL) * (size_t)(B * BONE_ROWS * Fp + 1));
+    if (!table) return NULL;
+    for (int64_t b = 0; b < B; ++b)
+        for (int64_t k = 0; k < Fp; ++k) {
+            REAL *T = table + b * BONE_ROWS * Fp + k;
+            if (k >= F) {
+                for (int r = 0; r < BONE_ROWS; ++r) T[r * Fp] = r == 18 ? 1 : 0;
+                T[19 * Fp] = -1;
+                continue;
+            }
+            const REAL *P = fd->posed + (b * F + k) * POSED_PARAMS;
+            const REAL *p = fd->params + k * FIELD_PARAMS;
+            for (int r = 0; r < 12; ++r) T[r * Fp] = P[r];
+            REAL axis[3] = {p[3] - p[0], p[4] - p[1], p[5] - p[2]};
+            for (int r = 0; r < 3; ++r) { T[(12 + r) * Fp] = p[r]; T[(15 + r) * Fp] = axis[r]; }
+            T[18 * Fp] = axis[0] * axis[0] + axis[1] * axis[1] + axis[2] * axis[2];
+            T[19 * Fp] = p[8];
+        }
+    return table;
+}
+
 /* Candidates kept per point for the nearest-first order; beyond, fields are taken in order. */
 #define MAX_CANDIDATES 32
 
@@ -196,27 +246,37 @@ static REAL SFX(field_point)(const SFX(Field) *fd, int64_t b, const REAL x[3], R
     REAL best = 0, gk[3];
     int64_t best_k = -1;
     g[0] = g[1] = g[2] = 0;
-    for (int64_t k = 0; k < fd->F; ++k) {
-        const REAL *P = fd->posed + (b * fd->F + k) * POSED_PARAMS;
-        const REAL *p = fd->params + k * FIELD_PARAMS;
-        REAL mx = x[0] - P[12], my = x[1] - P[13], mz = x[2] - P[14];
-        if (!(mx * mx + my * my + mz * mz < P[15])) {  /* outside the bounding sphere */
-            if (mx != mx || my != my || mz != mz) nan_seen = 1;
-            continue;
+    if (x[0] != x[0] || x[1] != x[1] || x[2] != x[2]) return (REAL)NAN;
+    const int64_t Fp = fd->Fp;
+    for (int64_t k0 = 0; k0 < Fp; k0 += BONE_BLOCK) {
+        /* The capsule test of BONE_BLOCK bones at once (bone_table's rows, lane l = bone k0+l):
+         * rest-frame point y, its distance to the segment; padding bones have outer -1. */
+        const REAL *T = fd->bones + b * BONE_ROWS * Fp + k0;
+        REAL ys[3][BONE_BLOCK], diffs[3][BONE_BLOCK], dists[BONE_BLOCK];
+#pragma omp simd
+        for (int l = 0; l < BONE_BLOCK; ++l) {
+            REAL y[3], diff[3];
+            for (int r = 0; r < 3; ++r)
+                y[r] = T[(3 * r) * Fp + l] * x[0] + T[(3 * r + 1) * Fp + l] * x[1]
+                       + T[(3 * r + 2) * Fp + l] * x[2] - T[(9 + r) * Fp + l];
+            REAL rel = (y[0] - T[12 * Fp + l]) * T[15 * Fp + l]
+                       + (y[1] - T[13 * Fp + l]) * T[16 * Fp + l]
+                       + (y[2] - T[14 * Fp + l]) * T[17 * Fp + l];
+            REAL t = rel / T[18 * Fp + l];
+            t = t < 0 ? 0 : (t > 1 ? 1 : t);
+            for (int r = 0; r < 3; ++r) diff[r] = y[r] - (T[(12 + r) * Fp + l] + t * T[(15 + r) * Fp + l]);
+            dists[l] = SQRT(diff[0] * diff[0] + diff[1] * diff[1] + diff[2] * diff[2]);
+            for (int r = 0; r < 3; ++r) { ys[r][l] = y[r]; diffs[r][l] = diff[r]; }
         }
+        for (int l = 0; l < BONE_BLOCK; ++l) {
+        if (!(dists[l] < T[19 * Fp + l])) continue;    /* outside the support capsule */
+        const int64_t k = k0 + l;
+        const REAL *p = fd->params + k * FIELD_PARAMS;
         SFX(Candidate) c;
         c.k = k;
-        for (int r = 0; r < 3; ++r)
-            c.y[r] = P[3 * r] * x[0] + P[3 * r + 1] * x[1] + P[3 * r + 2] * x[2] - P[9 + r];
-        REAL axis[3] = {p[3] - p[0], p[4] - p[1], p[5] - p[2]};
-        REAL rel = (c.y[0] - p[0]) * axis[0] + (c.y[1] - p[1]) * axis[1]
-                   + (c.y[2] - p[2]) * axis[2];
-        REAL t = rel / (axis[0] * axis[0] + axis[1] * axis[1] + axis[2] * axis[2]);
-        t = t < 0 ? 0 : (t > 1 ? 1 : t);
-        REAL diff[3];
-        for (int r = 0; r < 3; ++r) diff[r] = c.y[r] - (p[r] + t * axis[r]);
-        c.dist = SQRT(diff[0] * diff[0] + diff[1] * diff[1] + diff[2] * diff[2]);
-        if (!(c.dist < p[8])) continue;             /* outside the support capsule */
+        c.dist = dists[l];
+        REAL diff[3] = {diffs[0][l], diffs[1][l], diffs[2][l]};
+        for (int r = 0; r < 3; ++r) c.y[r] = ys[r][l];
         REAL clamped = c.dist > fd->tiny ? c.dist : fd->tiny;
         for (int r = 0; r < 3; ++r) c.unit[r] = diff[r] / clamped;
         REAL span = p[8] - p[7];
@@ -235,6 +295,7 @@ static REAL SFX(field_point)(const SFX(Field) *fd, int64_t b, const REAL x[3], R
         if (value != value) nan_seen = 1;
         else if (value > best || (value == best && best_k >= 0 && k < best_k)) {
             best = value; best_k = k; g[0] = gk[0]; g[1] = gk[1]; g[2] = gk[2];
+        }
         }
     }
     for (int i = 0; i < count;) {
@@ -270,16 +331,23 @@ static REAL SFX(field_point)(const SFX(Field) *fd, int64_t b, const REAL x[3], R
     return nan_seen ? (REAL)NAN : best;
 }
 
-/* The composed field at points (B, P, 3): value (B, P), grad (B, P, 3). */
-void SFX(implicit_field)(int64_t B, int64_t P, int64_t F, int64_t N, int64_t n,
+/* The composed field at points (B, P, 3): value (B, P), grad (B, P, 3). Returns 0, or -1 when
+ * out of memory. */
+int SFX(implicit_field)(int64_t B, int64_t P, int64_t F, int64_t N, int64_t n,
                          const REAL *params, const REAL *posed, const int64_t *grid_index,
                          const REAL *soa, const REAL *poly, const REAL *grids, REAL hrbf_tiny,
                          REAL tiny, const REAL *points, REAL *value, REAL *grad, int threads)
 {
-    SFX(Field) fd = {F, N, n, params, posed, grid_index, soa, poly, grids, hrbf_tiny, tiny};
+    SFX(Field) fd = SFX(field_data)(F, N, n, params, posed, grid_index, soa, poly, grids,
+                                    hrbf_tiny, tiny);
+    REAL *bones = SFX(bone_table)(&fd, B);
+    if (!bones) return -1;
+    fd.bones = bones;
 #pragma omp parallel for schedule(dynamic, 64) num_threads(threads) if (threads > 1)
     for (int64_t bp = 0; bp < B * P; ++bp)
         value[bp] = SFX(field_point)(&fd, bp / P, points + 3 * bp, grad + 3 * bp);
+    free(bones);
+    return 0;
 }
 
 static inline int SFX(finite3)(const REAL *x)
@@ -302,7 +370,8 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
                           int threads)
 {
     const REAL tiny = (REAL)options[OPT_TINY];
-    SFX(Field) fd = {F, N, n, params, posed, grid_index, soa, poly, grids, hrbf_tiny, tiny};
+    SFX(Field) fd = SFX(field_data)(F, N, n, params, posed, grid_index, soa, poly, grids,
+                                    hrbf_tiny, tiny);
     const REAL step = (REAL)options[OPT_STEP], tolerance = (REAL)options[OPT_TOLERANCE];
     const REAL cos_contact = (REAL)options[OPT_COS_CONTACT];
     const REAL exponent = (REAL)options[OPT_RELAX_EXPONENT];
@@ -312,7 +381,9 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
     const int relax = flags[FLAG_RELAX] && neighbours != NULL;
     REAL *work = (REAL *)malloc(sizeof(REAL) * (size_t)(13 * V + 1));
     uint8_t *active = (uint8_t *)malloc((size_t)V + 1);
-    if (!work || !active) { free(work); free(active); return -1; }
+    REAL *bones = SFX(bone_table)(&fd, B);
+    if (!work || !active || !bones) { free(work); free(active); free(bones); return -1; }
+    fd.bones = bones;
     REAL *moved = work, *direction = work + 3 * V, *previous_direction = work + 6 * V;
     REAL *previous_v = work + 9 * V, *mu = work + 12 * V;
     for (int64_t b = 0; b < B; ++b) {
@@ -423,6 +494,7 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
     }
     free(work);
     free(active);
+    free(bones);
     return 0;
 }
 

@@ -130,15 +130,16 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *re
     }                                                                                             \
 }
 
-/* LBS for few poses: affine (B, J, 12) pose-major; each vertex blends its 3x4 matrix first, in
- * twelve scalar accumulators (an array here is spilled and reloaded through store forwarding). */
+/* LBS for few poses: the transforms themselves, (B, J, 4, 4) pose-major (a matrix's first 12
+ * entries are its 3x4 affine part); each vertex blends its 3x4 matrix first, in twelve scalar
+ * accumulators (an array here is spilled and reloaded through store forwarding). */
 #define LBS_FEW_VERTEX(REAL)                                                                      \
     {                                                                                             \
         REAL m0 = 0, m1 = 0, m2 = 0, m3 = 0, m4 = 0, m5 = 0, m6 = 0, m7 = 0, m8 = 0, m9 = 0;      \
         REAL m10 = 0, m11 = 0;                                                                    \
         for (int64_t k = 0; k < K; ++k) {                                                         \
             REAL w = weights[v * K + k];                                                          \
-            const REAL *t = pose + indices[v * K + k] * 12;                                       \
+            const REAL *t = pose + indices[v * K + k] * 16;                                       \
             m0 += w * t[0]; m1 += w * t[1]; m2 += w * t[2]; m3 += w * t[3];                       \
             m4 += w * t[4]; m5 += w * t[5]; m6 += w * t[6]; m7 += w * t[7];                       \
             m8 += w * t[8]; m9 += w * t[9]; m10 += w * t[10]; m11 += w * t[11];                   \
@@ -151,11 +152,10 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *re
 
 #define LBS_FORWARD_FEW(NAME, REAL, VERTEX)                                                       \
 void NAME(int64_t V, int64_t K, int64_t J, int64_t B, const REAL *rest, const REAL *weights,      \
-          const int64_t *indices, const REAL *affine, REAL *out, int threads)                      \
+          const int64_t *indices, const REAL *transforms, REAL *out, int threads)                  \
 {                                                                                                 \
-    (void)J;                                                                                      \
     for (int64_t b = 0; b < B; ++b) {                                                             \
-        const REAL *pose = affine + b * J * 12;                                                   \
+        const REAL *pose = transforms + b * J * 16;                                               \
         REAL *o = out + b * V * 3;                                                                \
         _Pragma("omp parallel for schedule(static) num_threads(threads) if(threads > 1)")        \
         for (int64_t v = 0; v < V; ++v) VERTEX                                                    \
@@ -164,19 +164,21 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, const REAL *rest, const RE
 
 #if defined(__AVX512F__)
 /* float32 with AVX-512: the 3x4 blend in one register (masked 12-float loads), the three row
- * products summed within 128-bit lanes and compress-stored as x, y, z. */
+ * products summed within 128-bit lanes, compressed in a register and stored as x, y, z with a
+ * 3-lane masked store (a compress-store to memory is microcoded: 15% slower per vertex). */
 #define LBS_FEW_VERTEX_AVX512                                                                     \
     {                                                                                             \
         __m512 m = _mm512_setzero_ps();                                                           \
         for (int64_t k = 0; k < K; ++k) {                                                         \
-            __m512 t = _mm512_maskz_loadu_ps(0x0FFF, pose + indices[v * K + k] * 12);             \
+            __m512 t = _mm512_maskz_loadu_ps(0x0FFF, pose + indices[v * K + k] * 16);             \
             m = _mm512_fmadd_ps(_mm512_set1_ps(weights[v * K + k]), t, m);                        \
         }                                                                                         \
         __m128 p = _mm_set_ps(1.0f, rest[3 * v + 2], rest[3 * v + 1], rest[3 * v]);              \
         __m512 prod = _mm512_mul_ps(m, _mm512_broadcast_f32x4(p));                                \
         prod = _mm512_add_ps(prod, _mm512_permute_ps(prod, _MM_SHUFFLE(2, 3, 0, 1)));             \
         prod = _mm512_add_ps(prod, _mm512_permute_ps(prod, _MM_SHUFFLE(1, 0, 3, 2)));             \
-        _mm512_mask_compressstoreu_ps(o + 3 * v, 0x0111, prod);                                   \
+        _mm_mask_storeu_ps(o + 3 * v, 0x7,                                                        \
+                           _mm512_castps512_ps128(_mm512_maskz_compress_ps(0x0111, prod)));       \
     }
 LBS_FORWARD_FEW(lbs_forward_few_f32, float, LBS_FEW_VERTEX_AVX512)
 #else

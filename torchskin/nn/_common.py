@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .._utils import check_finite, check_shape, checks_enabled
+from .._utils import check_finite, check_same_float, check_shape, checks_enabled
 from ..functional.weights import check_weights
 
 
@@ -41,3 +41,28 @@ def rederive_after_load(module: nn.Module, incompatible_keys: object) -> None:  
     A module-level function (not a lambda), so the layers stay picklable.
     """
     module._derive_tables()
+
+
+def kernel_transforms(
+    rest_vertices: torch.Tensor, transforms: torch.Tensor
+) -> tuple[int, torch.Tensor]:
+    """``(J, transforms (B, J, 4, 4))`` for a kernel call: the shape and dtype checked against the
+    rest data, leading dimensions flattened (the same tensor when there was one). The common
+    ``(B, J, 4, 4)`` case of the rest data's dtype is checked inline: a one-pose call takes about
+    50 us, and the general checks and reshapes had taken 10 of them."""
+    shape = transforms.shape
+    if len(shape) == 4 and shape[2] == 4 and shape[3] == 4:
+        if transforms.dtype == rest_vertices.dtype:
+            return shape[1], transforms
+    joints = check_shape("transforms", transforms, ("...", "J", 4, 4))["J"]
+    check_same_float(rest_vertices=rest_vertices, transforms=transforms)
+    return joints, transforms.reshape((-1, joints, 4, 4))
+
+
+def unflatten_posed(
+    posed: torch.Tensor, flat: torch.Tensor, transforms: torch.Tensor
+) -> torch.Tensor:
+    """A kernel's ``(B, V, 3)`` result with the leading dimensions of ``transforms`` again."""
+    if flat is transforms:
+        return posed
+    return posed.reshape(transforms.shape[:-3] + posed.shape[-2:])

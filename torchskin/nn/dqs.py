@@ -6,7 +6,7 @@ import torch
 from torch import nn
 
 from .. import _kernels
-from .._utils import check_finite, check_same_float, check_shape, checks_enabled, eps_for
+from .._utils import check_finite, check_shape, checks_enabled, eps_for
 from ..errors import WeightsError
 from ..functional.dqs import (
     NONRIGID_RULES,
@@ -17,7 +17,7 @@ from ..functional.dqs import (
     dual_quaternion_skinning,
 )
 from ..functional.weights import check_weights, nonzero_influences
-from ._common import _as_float_tensor, rederive_after_load
+from ._common import _as_float_tensor, kernel_transforms, rederive_after_load, unflatten_posed
 
 __all__ = ["DualQuaternionSkinning", "LinearDualQuaternionMix"]
 
@@ -101,8 +101,7 @@ class DualQuaternionSkinning(nn.Module):
             return None
         if not _kernels.inference_available(self.rest_vertices, transforms):
             return None
-        joints = check_shape("transforms", transforms, ("...", "J", 4, 4))["J"]
-        check_same_float(rest_vertices=self.rest_vertices, transforms=transforms)
+        joints, flat = kernel_transforms(self.rest_vertices, transforms)
         if self.num_joints is not None and joints != self.num_joints:
             return None  # dense weights with another J: the functional names the problem
         if joints <= self.max_joint_index:
@@ -111,7 +110,6 @@ class DualQuaternionSkinning(nn.Module):
             )
         if checks_enabled():
             check_finite("transforms", transforms)
-        flat = transforms.reshape((-1, joints, 4, 4))
         posed = _kernels.dqs_forward(
             self.rest_vertices,
             self.kernel_weights,
@@ -120,7 +118,7 @@ class DualQuaternionSkinning(nn.Module):
             flat,
             eps_for(transforms.dtype),
         )
-        return posed.reshape(transforms.shape[:-3] + self.rest_vertices.shape)
+        return unflatten_posed(posed, flat, transforms)
 
     def forward(self, transforms: torch.Tensor) -> torch.Tensor:
         """Posed vertices ``(..., V, 3)`` for skinning transforms ``(..., J, 4, 4)``."""

@@ -6,7 +6,7 @@ import torch
 from torch import nn
 
 from .. import _kernels, _precision
-from .._utils import check_finite, check_same_float, check_shape, checks_enabled
+from .._utils import check_finite, check_shape, checks_enabled
 from ..errors import DTypeError, ShapeError, ValueCheckError, WeightsError
 from ..functional.lbs import (
     compact_coefficients,
@@ -16,7 +16,7 @@ from ..functional.lbs import (
     skinning_matrix,
 )
 from ..functional.weights import check_weights, nonzero_influences
-from ._common import _as_float_tensor, rederive_after_load
+from ._common import _as_float_tensor, kernel_transforms, rederive_after_load, unflatten_posed
 
 __all__ = ["LinearBlendSkinning", "GeneralLinearSkinning"]
 
@@ -148,18 +148,16 @@ class LinearBlendSkinning(nn.Module):
         if not _kernels.available(self.rest_vertices, transforms, *extra):
             return None
         # Fixed rest data was checked at construction: only the transforms are checked.
-        joints = check_shape("transforms", transforms, ("...", "J", 4, 4))["J"]
-        check_same_float(rest_vertices=self.rest_vertices, transforms=transforms)
+        joints, flat = kernel_transforms(self.rest_vertices, transforms)
         if joints <= self.max_joint_index:
             raise WeightsError(
                 f"joint indices need at least {self.max_joint_index + 1} transforms, got J={joints}"
             )
-        flat = transforms.reshape((-1, joints, 4, 4))
         target = None if out is None else out.view(flat.shape[0], -1, 3)
         posed = _kernels.lbs_forward(
             self.rest_vertices, self.kernel_weights, self.kernel_indices, flat, out=target
         )
-        return posed.reshape(transforms.shape[:-3] + self.rest_vertices.shape)
+        return unflatten_posed(posed, flat, transforms)
 
     def _forward_into(self, transforms: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
         if not isinstance(out, torch.Tensor):
