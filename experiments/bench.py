@@ -27,6 +27,7 @@ second. ``--json`` writes everything (default ``experiments/results/bench.json``
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import sys
@@ -260,6 +261,9 @@ def fk(args: argparse.Namespace) -> dict:
     return row
 
 
+_GRID_RESOLUTION = 32
+
+
 def _implicit_variants(rings: int, segments: int, bones: int) -> tuple[dict, dict]:
     """LBS, DQS and implicit closures for one bent tube, and the fit time."""
     from _rigs import skinning_transforms, tube_rig
@@ -278,14 +282,37 @@ def _implicit_variants(rings: int, segments: int, bones: int) -> tuple[dict, dic
         torch.tensor(rig.parents), rig.joints,
     )  # fmt: skip
     fit_s = time.perf_counter() - start
+    # The same fields baked into 32^3 grids of [h, grad h] (the research code bakes 64^3
+    # textures; here 64^3 grids miss the 2 MB L2 and are slower than the exact HRBFs).
+    field = copy.deepcopy(layer.field)
+    start = time.perf_counter()
+    field.build_grids(_GRID_RESOLUTION)
+    grid_s = time.perf_counter() - start
+    gridded = ImplicitSkinning(
+        "dqs", rig.verts, torch.as_tensor(rig.faces), weights, None,
+        torch.tensor(rig.parents), rig.joints, field=field,
+    )  # fmt: skip
+    with torch.no_grad():
+        offset = (gridded(transforms) - layer(transforms)).norm(dim=-1)
     lbs = LinearBlendSkinning(rig.verts, weights)
     dqs = DualQuaternionSkinning(rig.verts, weights)
     fns = {
         "lbs": lambda: lbs(transforms),
         "dqs": lambda: dqs(transforms),
         "implicit": lambda: layer(transforms),
+        f"implicit_grid{_GRID_RESOLUTION}": lambda: gridded(transforms),
     }
-    return fns, {"vertices": rig.verts.shape[0], "bones": bones, "fit_s": fit_s}
+    row = {
+        "vertices": rig.verts.shape[0],
+        "bones": bones,
+        "fit_s": fit_s,
+        "grid_resolution": _GRID_RESOLUTION,
+        "grid_build_s": grid_s,
+        # grid against exact result, per vertex, in tube radii (0.2)
+        "grid_offset_mean_radii": float(offset.mean()) / 0.2,
+        "grid_offset_max_radii": float(offset.max()) / 0.2,
+    }
+    return fns, row
 
 
 def implicit(args: argparse.Namespace) -> list[dict]:
@@ -299,8 +326,10 @@ def implicit(args: argparse.Namespace) -> list[dict]:
         rows.append(row)
         ms = {name: f"{t * 1e3:.1f} ms" for name, t in row["median_s"].items()}
         print(
-            f"implicit tube {row['vertices']} vertices, {bones} bones: fit {row['fit_s']:.2f} s; "
-            f"per frame {ms}"
+            f"implicit tube {row['vertices']} vertices, {bones} bones: fit {row['fit_s']:.2f} s "
+            f"(+ {row['grid_build_s']:.2f} s for {row['grid_resolution']}^3 grids, which move "
+            f"vertices by {row['grid_offset_mean_radii']:.4f} radii on average, "
+            f"{row['grid_offset_max_radii']:.3f} at most); per frame {ms}"
         )
     return rows
 

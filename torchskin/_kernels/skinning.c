@@ -481,9 +481,32 @@ DQS_FORWARD_FEW(dqs_forward_few_f32, float, 0)
 DQS_FORWARD_FEW(dqs_forward_few_f64, double, 0)
 DQS_FORWARD_FEW(dqs_forward_few_rigid_scalar_f32, float, 1)
 #if defined(__AVX2__) && defined(__FMA__)
+typedef float Vec8f __attribute__((vector_size(32)));
+
+/* r[c] lane t <- r[t] lane c: the 8x8 transpose of eight 8-float rows. */
+static inline void transpose8_f32(__m256 r[8])
+{
+    __m256 t[8], u[8];
+    for (int i = 0; i < 4; ++i) {
+        t[2 * i] = _mm256_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+        t[2 * i + 1] = _mm256_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+    }
+    for (int i = 0; i < 2; ++i)
+        for (int h = 0; h < 2; ++h) {
+            u[4 * i + 2 * h] = _mm256_shuffle_ps(t[4 * i + h], t[4 * i + 2 + h], 0x44);
+            u[4 * i + 2 * h + 1] = _mm256_shuffle_ps(t[4 * i + h], t[4 * i + 2 + h], 0xEE);
+        }
+    /* u[0..3]: components 0-3 (low half) / 4-7 (high half) of rows 0-3; u[4..7] of rows 4-7 */
+    for (int c = 0; c < 4; ++c) {
+        r[c] = _mm256_permute2f128_ps(u[c], u[4 + c], 0x20);
+        r[4 + c] = _mm256_permute2f128_ps(u[c], u[4 + c], 0x31);
+    }
+}
+
 /* float32, rigid bones, few poses: each joint's real part and dual quaternion interleaved in one
  * 8-float row, so an influence is one 256-bit load and one fused multiply-add (the scalar form
- * is bound by its eight loads). */
+ * is bound by its eight loads); eight vertices' blends are then transposed so that the
+ * normalisation and the rotation run across lanes (the scalar tail had been half the time). */
 void dqs_forward_few_rigid_f32(int64_t V, int64_t K, int64_t J, int64_t B, const float *rest,
                                const float *weights, const int64_t *indices,
                                const int64_t *pivots, int running, const float *real,
@@ -512,41 +535,61 @@ void dqs_forward_few_rigid_f32(int64_t V, int64_t K, int64_t J, int64_t B, const
                     signs[i * J + j] = d < 0 ? -1.0f : 1.0f;
                 }
         float *ob = out + b * V * 3;
+        const int64_t groups = (V + 7) / 8;
 #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
-        for (int64_t v = 0; v < V; ++v) {
-            float x = rest[3 * v], y = rest[3 * v + 1], z = rest[3 * v + 2];
-            __m256 q = _mm256_setzero_ps();
-            if (running) {
-                for (int64_t k = 0; k < K; ++k) {
-                    float w = weights[v * K + k];
-                    if (w == 0) continue;
-                    __m256 rg = _mm256_loadu_ps(table + 8 * indices[v * K + k]);
-                    __m128 d = _mm_mul_ps(_mm256_castps256_ps128(q), _mm256_castps256_ps128(rg));
-                    d = _mm_add_ps(d, _mm_movehl_ps(d, d));
-                    d = _mm_add_ss(d, _mm_movehdup_ps(d));
-                    float sw = _mm_cvtss_f32(d) < 0 ? -w : w;
-                    q = _mm256_fmadd_ps(_mm256_set1_ps(sw), rg, q);
-                }
-            } else {
-                const float *row = signs + pivots[v] * J;
-                for (int64_t k = 0; k < K; ++k) {
-                    int64_t j = indices[v * K + k];
-                    __m256 rg = _mm256_loadu_ps(table + 8 * j);
-                    q = _mm256_fmadd_ps(_mm256_set1_ps(weights[v * K + k] * row[j]), rg, q);
+        for (int64_t group = 0; group < groups; ++group) {
+            const int64_t v0 = group * 8, nv = V - v0 < 8 ? V - v0 : 8;
+            __m256 q[8];
+            for (int64_t t = 0; t < 8; ++t) {
+                q[t] = _mm256_setzero_ps();
+                if (t >= nv) continue;
+                const int64_t v = v0 + t;
+                if (running) {
+                    for (int64_t k = 0; k < K; ++k) {
+                        float w = weights[v * K + k];
+                        if (w == 0) continue;
+                        __m256 rg = _mm256_loadu_ps(table + 8 * indices[v * K + k]);
+                        __m128 d = _mm_mul_ps(_mm256_castps256_ps128(q[t]),
+                                              _mm256_castps256_ps128(rg));
+                        d = _mm_add_ps(d, _mm_movehl_ps(d, d));
+                        d = _mm_add_ss(d, _mm_movehdup_ps(d));
+                        float sw = _mm_cvtss_f32(d) < 0 ? -w : w;
+                        q[t] = _mm256_fmadd_ps(_mm256_set1_ps(sw), rg, q[t]);
+                    }
+                } else {
+                    const float *row = signs + pivots[v] * J;
+                    for (int64_t k = 0; k < K; ++k) {
+                        int64_t j = indices[v * K + k];
+                        __m256 rg = _mm256_loadu_ps(table + 8 * j);
+                        q[t] = _mm256_fmadd_ps(_mm256_set1_ps(weights[v * K + k] * row[j]), rg,
+                                               q[t]);
+                    }
                 }
             }
-            float c[8];
-            _mm256_storeu_ps(c, q);
-            float a0 = c[0], dx = c[1], dy = c[2], dz = c[3];
-            float ae = c[4], ex = c[5], ey = c[6], ez = c[7];
-            float n2 = a0 * a0 + dx * dx + dy * dy + dz * dz;
-            float scale = 2 / (n2 > eps ? n2 : eps);
-            float ux = dy * z - dz * y + a0 * x + ex;
-            float uy = dz * x - dx * z + a0 * y + ey;
-            float uz = dx * y - dy * x + a0 * z + ez;
-            ob[3 * v] = x + scale * (dy * uz - dz * uy + a0 * ex - ae * dx);
-            ob[3 * v + 1] = y + scale * (dz * ux - dx * uz + a0 * ey - ae * dy);
-            ob[3 * v + 2] = z + scale * (dx * uy - dy * ux + a0 * ez - ae * dz);
+            /* eight vertices' blends as components across lanes: the tail runs vectorised */
+            transpose8_f32(q);
+            float xs[8] = {0}, ys[8] = {0}, zs[8] = {0};
+            for (int64_t t = 0; t < nv; ++t) {
+                xs[t] = rest[3 * (v0 + t)]; ys[t] = rest[3 * (v0 + t) + 1];
+                zs[t] = rest[3 * (v0 + t) + 2];
+            }
+            Vec8f x = (Vec8f)_mm256_loadu_ps(xs), y = (Vec8f)_mm256_loadu_ps(ys);
+            Vec8f z = (Vec8f)_mm256_loadu_ps(zs);
+            Vec8f a0 = (Vec8f)q[0], dx = (Vec8f)q[1], dy = (Vec8f)q[2], dz = (Vec8f)q[3];
+            Vec8f ae = (Vec8f)q[4], ex = (Vec8f)q[5], ey = (Vec8f)q[6], ez = (Vec8f)q[7];
+            Vec8f n2 = a0 * a0 + dx * dx + dy * dy + dz * dz;
+            /* max(n2, eps): eps where n2 is NaN, as the scalar form's n2 > eps ? n2 : eps */
+            Vec8f scale = 2 / (Vec8f)_mm256_max_ps((__m256)n2, _mm256_set1_ps(eps));
+            Vec8f ux = dy * z - dz * y + a0 * x + ex;
+            Vec8f uy = dz * x - dx * z + a0 * y + ey;
+            Vec8f uz = dx * y - dy * x + a0 * z + ez;
+            Vec8f px = x + scale * (dy * uz - dz * uy + a0 * ex - ae * dx);
+            Vec8f py = y + scale * (dz * ux - dx * uz + a0 * ey - ae * dy);
+            Vec8f pz = z + scale * (dx * uy - dy * ux + a0 * ez - ae * dz);
+            for (int64_t t = 0; t < nv; ++t) {
+                float *o = ob + 3 * (v0 + t);
+                o[0] = px[t]; o[1] = py[t]; o[2] = pz[t];
+            }
         }
     }
     free(table);

@@ -141,13 +141,16 @@ def compact_skinning(
         raise WeightsError(
             f"joint indices need at least {int(columns.max()) // 4 + 1} transforms, got J={joints}"
         )
-    # Large batches in chunks of poses: the product and its transposed copy stay bounded.
+    # Large batches in chunks of poses: the product and its transposed copy stay bounded. Their
+    # 6 floats per vertex and pose measured as 14 in resident growth (the sparse product's own
+    # buffers, the allocator's slack): 12 keeps the peak under the output's size (0.5x at
+    # 100k x 64 x 64, against 1.04x with 6).
     chunked = run_in_pose_chunks(
         lambda part: _unstack_positions(
             row_sparse_matmul(values, columns, _stack_columns(part)), part.shape[:1]
         ),
         transforms,
-        6 * values.shape[0],
+        12 * values.shape[0],
     )
     if chunked is not None:
         return chunked
