@@ -235,15 +235,18 @@ def test_fused_smoothing_equals_pytorch(rig) -> None:  # noqa: ANN001
     assert not torch.equal(fused[0], vertices)
 
 
-@pytest.mark.parametrize("count", [1, 7, 64])
-def test_hrbf_kernel_equals_pytorch_for_odd_and_even_point_counts(count: int) -> None:
+@pytest.mark.parametrize(
+    ("count", "centres"), [(1, 20), (7, 20), (64, 20), (7, 5), (7, 16), (7, 52)]
+)
+def test_hrbf_kernel_equals_pytorch_for_odd_and_even_point_counts(count: int, centres: int) -> None:
+    """Points in pairs and alone; centres in blocks of 16, a last half block of 8, or both."""
     from torchskin.implicit import HRBF, hrbf_evaluate
 
     g = torch.Generator().manual_seed(count)
     hrbf = HRBF(
-        torch.rand(3, 20, 3, generator=g, dtype=torch.float64),
-        torch.randn(3, 20, generator=g, dtype=torch.float64),
-        torch.randn(3, 20, 3, generator=g, dtype=torch.float64),
+        torch.rand(3, centres, 3, generator=g, dtype=torch.float64),
+        torch.randn(3, centres, generator=g, dtype=torch.float64),
+        torch.randn(3, centres, 3, generator=g, dtype=torch.float64),
         torch.randn(3, 4, generator=g, dtype=torch.float64),
     )
     points = torch.rand(3, count, 3, generator=g, dtype=torch.float64)

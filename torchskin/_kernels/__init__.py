@@ -74,9 +74,9 @@ _PARALLEL_MIN_WORK = 1 << 16
 # Below this many poses the forward blends each vertex's 3x4 matrix first (pose-major layout);
 # from it on it vectorises across poses.
 _FEW_POSES = 4
-# The HRBF loop (implicit_body.h) runs over blocks of this many centres (CENTRE_BLOCK there);
-# tables are padded to a multiple with zero coefficients.
-CENTRE_BLOCK = 16
+# The HRBF loop (implicit_body.h) runs over blocks of 16 centres and a last one of 8 (CENTRE_PAD
+# there): tables are padded to a multiple of 8 with zero coefficients.
+CENTRE_PAD = 8
 # Bones whose 3x3 differs from its polar rotation by at most this many ulps count as rigid.
 _RIGID_ROUNDING = 16
 
@@ -547,7 +547,7 @@ def hrbf_forward(
     (F, 4)``. Explicit differences (exact near centres); no autograd."""
     fields, count = points.shape[:2]
     soa = torch.cat([centers, alpha.unsqueeze(-1), beta], dim=-1)
-    pad = -soa.shape[1] % CENTRE_BLOCK  # zero coefficients add exactly 0
+    pad = -soa.shape[1] % CENTRE_PAD  # zero coefficients add exactly 0
     soa = torch.cat([soa, soa.new_zeros(fields, pad, 7)], dim=1).transpose(1, 2).contiguous()
     centres = soa.shape[2]
     points, poly = points.contiguous(), poly.contiguous()

@@ -34,9 +34,11 @@ typedef struct {
 #endif
 
 /* hrbf.py, _evaluate_chunk_direct: value and unit-coordinate gradient of field k at q. N is a
- * multiple of CENTRE_BLOCK (padding centres have zero coefficients and add exactly 0), so the
- * loop runs in full SIMD blocks with per-lane partial sums. */
+ * multiple of CENTRE_PAD (padding centres have zero coefficients and add exactly 0), so the
+ * loop runs in full SIMD blocks of CENTRE_BLOCK with per-lane partial sums, then one half block
+ * where N leaves one (52 centres: 3 blocks and a half, not 4 blocks). */
 #define CENTRE_BLOCK 16
+#define CENTRE_PAD 8
 static inline REAL SFX(hrbf_point)(const SFX(Field) *fd, int64_t k, const REAL q[3], REAL g[3])
 {
     const int64_t N = fd->N;
@@ -44,9 +46,15 @@ static inline REAL SFX(hrbf_point)(const SFX(Field) *fd, int64_t k, const REAL q
     const REAL x = q[0], y = q[1], z = q[2], tiny = fd->hrbf_tiny;
     REAL h[CENTRE_BLOCK] = {0}, gx[CENTRE_BLOCK] = {0}, gy[CENTRE_BLOCK] = {0};
     REAL gz[CENTRE_BLOCK] = {0};
-    for (int64_t j0 = 0; j0 < N; j0 += CENTRE_BLOCK) {
+    int64_t j0 = 0;
+    for (; j0 + CENTRE_BLOCK <= N; j0 += CENTRE_BLOCK) {
 #pragma omp simd
         for (int l = 0; l < CENTRE_BLOCK; ++l)
+            HRBF_TERM(s, N, j0 + l, x, y, z, h[l], gx[l], gy[l], gz[l]);
+    }
+    if (j0 < N) {
+#pragma omp simd
+        for (int l = 0; l < CENTRE_PAD; ++l)
             HRBF_TERM(s, N, j0 + l, x, y, z, h[l], gx[l], gy[l], gz[l]);
     }
     REAL th = 0, tx = 0, ty = 0, tz = 0;
@@ -66,9 +74,17 @@ static inline void SFX(hrbf_point2)(const SFX(Field) *fd, const int64_t k[2], co
     REAL h0[CENTRE_BLOCK] = {0}, x0[CENTRE_BLOCK] = {0}, y0[CENTRE_BLOCK] = {0};
     REAL z0[CENTRE_BLOCK] = {0}, h1[CENTRE_BLOCK] = {0}, x1[CENTRE_BLOCK] = {0};
     REAL y1[CENTRE_BLOCK] = {0}, z1[CENTRE_BLOCK] = {0};
-    for (int64_t j0 = 0; j0 < N; j0 += CENTRE_BLOCK) {
+    int64_t j0 = 0;
+    for (; j0 + CENTRE_BLOCK <= N; j0 += CENTRE_BLOCK) {
 #pragma omp simd
         for (int l = 0; l < CENTRE_BLOCK; ++l) {
+            HRBF_TERM(s0, N, j0 + l, q[0][0], q[0][1], q[0][2], h0[l], x0[l], y0[l], z0[l]);
+            HRBF_TERM(s1, N, j0 + l, q[1][0], q[1][1], q[1][2], h1[l], x1[l], y1[l], z1[l]);
+        }
+    }
+    if (j0 < N) {
+#pragma omp simd
+        for (int l = 0; l < CENTRE_PAD; ++l) {
             HRBF_TERM(s0, N, j0 + l, q[0][0], q[0][1], q[0][2], h0[l], x0[l], y0[l], z0[l]);
             HRBF_TERM(s1, N, j0 + l, q[1][0], q[1][1], q[1][2], h1[l], x1[l], y1[l], z1[l]);
         }

@@ -62,7 +62,7 @@ def field_tables(field, dtype: torch.dtype) -> dict:  # noqa: ANN001 - SkinningF
         dim=1,
     ).contiguous()
     soa = torch.cat([cast("centers"), cast("alpha")[..., None], cast("beta")], dim=-1)
-    pad = -soa.shape[1] % _kernels.CENTRE_BLOCK  # zero coefficients add exactly 0
+    pad = -soa.shape[1] % _kernels.CENTRE_PAD  # zero coefficients add exactly 0
     soa = torch.cat([soa, soa.new_zeros(soa.shape[0], pad, 7)], dim=1)
     grids = cast("grid_values").permute(0, 2, 3, 4, 1)  # node-major (G, n, n, n, 4)
     if grids.shape[0] == 0:
