@@ -41,6 +41,7 @@ __all__ = [
     "lbs_forward",
     "dqs_forward",
     "fk_forward",
+    "hrbf_table",
     "hrbf_forward",
     "implicit_field",
     "implicit_project",
@@ -74,9 +75,6 @@ _PARALLEL_MIN_WORK = 1 << 16
 # Below this many poses the forward blends each vertex's 3x4 matrix first (pose-major layout);
 # from it on it vectorises across poses.
 _FEW_POSES = 4
-# The HRBF loop (implicit_body.h) runs over blocks of 16 centres and a last one of 8 (CENTRE_PAD
-# there): tables are padded to a multiple of 8 with zero coefficients.
-CENTRE_PAD = 8
 # Bones whose 3x3 differs from its polar rotation by at most this many ulps count as rigid.
 _RIGID_ROUNDING = 16
 
@@ -172,7 +170,7 @@ def _declare(library: ctypes.CDLL) -> None:
         )
         getattr(library, f"implicit_field_{suffix}").restype = cint
         getattr(library, f"implicit_project_{suffix}").argtypes = (
-            [i64] * 6 + [ptr] * 6 + [real] + [ptr] * 12 + [cint]
+            [i64] * 6 + [ptr] * 6 + [real] + [ptr] * 13 + [cint]
         )
         getattr(library, f"implicit_project_{suffix}").restype = cint
         getattr(library, f"smooth_contacts_{suffix}").argtypes = (
@@ -534,6 +532,14 @@ def fk_forward(local: torch.Tensor, parents: torch.Tensor, reference) -> torch.T
     return _FusedFK.forward(_NoContext, local, parents, reference)
 
 
+def hrbf_table(centers: torch.Tensor, alpha: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
+    """The kernels' HRBF centre table ``(F, 8, N)``: rows ``cx, cy, cz, alpha, 3 alpha,
+    3 beta`` of centres ``(F, N, 3)``, ``alpha (F, N)``, ``beta (F, N, 3)`` (the factors of 3 of
+    the r^3 kernel's derivatives, multiplied once here instead of per term)."""
+    rows = [centers, alpha.unsqueeze(-1), 3 * alpha.unsqueeze(-1), 3 * beta]
+    return torch.cat(rows, dim=-1).transpose(1, 2).contiguous()
+
+
 def hrbf_forward(
     points: torch.Tensor,
     centers: torch.Tensor,
@@ -546,9 +552,7 @@ def hrbf_forward(
     ``points (F, M, 3)``; centres ``(F, N, 3)``, ``alpha (F, N)``, ``beta (F, N, 3)``, ``poly
     (F, 4)``. Explicit differences (exact near centres); no autograd."""
     fields, count = points.shape[:2]
-    soa = torch.cat([centers, alpha.unsqueeze(-1), beta], dim=-1)
-    pad = -soa.shape[1] % CENTRE_PAD  # zero coefficients add exactly 0
-    soa = torch.cat([soa, soa.new_zeros(fields, pad, 7)], dim=1).transpose(1, 2).contiguous()
+    soa = hrbf_table(centers, alpha, beta)
     centres = soa.shape[2]
     points, poly = points.contiguous(), poly.contiguous()
     value = torch.empty((fields, count), dtype=points.dtype)
@@ -633,12 +637,13 @@ def implicit_project(
         normals = normals.to(dtype).contiguous()
     if max_step is not None:
         max_step = max_step.to(dtype).expand(batch, count).contiguous()
-    neighbours = ring_weights = relaxable = None
+    neighbours = ring_weights = relaxable = valence = None
     width = 0
     if rings is not None:
         neighbours = rings.neighbours.long().contiguous()
         ring_weights = rings.weights.to(dtype).contiguous()
         relaxable = rings.relaxable.to(torch.uint8).contiguous()
+        valence = rings.valence.long().contiguous()
         width = neighbours.shape[1]
     numbers = torch.tensor(
         [
@@ -659,7 +664,8 @@ def implicit_project(
     initial = torch.empty((batch, count), dtype=dtype)
     done = torch.zeros(batch, dtype=torch.int64)
     fields, centres = tables["soa"].shape[0], tables["soa"].shape[2]
-    keep = (posed, iso, normals, max_step, neighbours, ring_weights, relaxable, numbers, flags)
+    keep = (posed, iso, normals, max_step, neighbours, ring_weights, relaxable, valence)
+    keep += (numbers, flags)
     code = getattr(_library(), f"implicit_project_{_suffix(dtype)}")(
         batch,
         count,
@@ -681,6 +687,7 @@ def implicit_project(
         _pointer(neighbours),
         _pointer(ring_weights),
         _pointer(relaxable),
+        _pointer(valence),
         numbers.data_ptr(),
         flags.data_ptr(),
         status.data_ptr(),

@@ -1,10 +1,13 @@
 /* Fused CPU kernels of implicit skinning (torchskin.implicit): the composed field of a
  * SkinningField whose joint operators are all `max`, and the whole per-frame projection loop of
  * torchskin.implicit.projection.project_to_iso (damped Newton steps, stopping rules, contact
- * rollback and Jacobi tangential relaxation), one pose after another, vertices in parallel.
+ * rollback and Jacobi tangential relaxation), one pose after another, the active vertices 16 at
+ * a time in SIMD lanes, blocks of them in parallel.
  *
- * The formulas are the PyTorch path's, operation for operation, so the two agree to round-off
- * (tests/test_kernels_implicit.py); the PyTorch modules are the documentation:
+ * The formulas are the PyTorch path's, so the two agree to round-off (float64 to 1e-11,
+ * tests/test_kernels_implicit.py): divisions by per-bone constants are products with their
+ * reciprocal, and float32 with AVX-512 takes 1/r from a refined reciprocal square root. The
+ * PyTorch modules are the documentation:
  *   per bone k at a posed point x:  y = A_k^-1 x - shift_k (rest frame), d = distance from y to
  *   the bone segment; outside the capsule d < b R the field is exactly 0 with a zero gradient;
  *   inside, h = scale * HRBF((y - offset) / scale) (exact differences, or the trilinear grid of
@@ -27,9 +30,6 @@
  *   shift), 12-14 posed middle of the capsule, 15 squared reach of its bounding sphere. */
 #define FIELD_PARAMS 19
 #define POSED_PARAMS 16
-/* The capsule test runs over blocks of BONE_BLOCK bones, BONE_ROWS numbers each (bone_table). */
-#define BONE_BLOCK 16
-#define BONE_ROWS 20
 
 /* Options of the projection, doubles: step, tolerance, cos(contact angle), relax exponent,
  * min gradient, divergence, tiny. Flags, int64: iterations, relax (0/1), rollback (0 none,
@@ -40,6 +40,47 @@ enum { FLAG_ITERATIONS, FLAG_RELAX, FLAG_ROLLBACK, FLAG_COUNT };
 /* Status codes (projection.py). */
 enum { CONVERGED = 0, CONTACT = 1, MAX_ITERATIONS = 2, OUTSIDE = 3, DIVERGED = 4 };
 
+#if defined(__AVX512F__)
+#include <immintrin.h>
+/* implicit_body.h's hrbf_lanes for float with AVX-512: the 16 points in one register's lanes, and
+ * 1/r from the approximate reciprocal square root and one Newton step (within about an ulp of
+ * 1/sqrtf: float32 round-off) instead of a square root and a division, which share one slow
+ * unit and bounded the loop (1.4x measured). */
+static inline void hrbf_lanes_avx512_f32(const float *s, int64_t N, const float *qx, const float *qy,
+                                  const float *qz, float tiny, float *h, float *hx, float *hy,
+                                  float *hz)
+{
+    const __m512 x = _mm512_loadu_ps(qx), y = _mm512_loadu_ps(qy), z = _mm512_loadu_ps(qz);
+    const __m512 floor_ = _mm512_set1_ps(tiny), three = _mm512_set1_ps(3.0f);
+    const __m512 half = _mm512_set1_ps(0.5f);
+    __m512 H = _mm512_setzero_ps(), GX = H, GY = H, GZ = H;
+    for (int64_t j = 0; j < N; ++j) {
+        __m512 dx = _mm512_sub_ps(x, _mm512_set1_ps(s[j]));
+        __m512 dy = _mm512_sub_ps(y, _mm512_set1_ps(s[N + j]));
+        __m512 dz = _mm512_sub_ps(z, _mm512_set1_ps(s[2 * N + j]));
+        __m512 al = _mm512_set1_ps(s[3 * N + j]), al3 = _mm512_set1_ps(s[4 * N + j]);
+        __m512 ex = _mm512_set1_ps(s[5 * N + j]), ey = _mm512_set1_ps(s[6 * N + j]);
+        __m512 ez = _mm512_set1_ps(s[7 * N + j]);
+        __m512 r2 = _mm512_fmadd_ps(dz, dz, _mm512_fmadd_ps(dy, dy, _mm512_mul_ps(dx, dx)));
+        r2 = _mm512_max_ps(r2, floor_);     /* tiny for a NaN r2, as r2 > tiny ? r2 : tiny */
+        __m512 e = _mm512_rsqrt14_ps(r2);    /* 14 bits; 28 after the Newton step below */
+        __m512 y0 = _mm512_mul_ps(r2, e);    /* r to 14 bits */
+        __m512 t = _mm512_mul_ps(half, _mm512_fnmadd_ps(y0, e, three));
+        e = _mm512_mul_ps(e, t);             /* 1/r */
+        __m512 r = _mm512_mul_ps(y0, t);     /* r */
+        __m512 bd = _mm512_fmadd_ps(ez, dz, _mm512_fmadd_ps(ey, dy, _mm512_mul_ps(ex, dx)));
+        H = _mm512_fmadd_ps(r, _mm512_fmadd_ps(r2, al, bd), H);
+        __m512 w = _mm512_fmadd_ps(r, al3, _mm512_mul_ps(bd, e));
+        GX = _mm512_fmadd_ps(r, ex, _mm512_fmadd_ps(w, dx, GX));
+        GY = _mm512_fmadd_ps(r, ey, _mm512_fmadd_ps(w, dy, GY));
+        GZ = _mm512_fmadd_ps(r, ez, _mm512_fmadd_ps(w, dz, GZ));
+    }
+    _mm512_storeu_ps(h, H); _mm512_storeu_ps(hx, GX);
+    _mm512_storeu_ps(hy, GY); _mm512_storeu_ps(hz, GZ);
+}
+#define HRBF_LANES hrbf_lanes_avx512_f32
+#endif
+
 #define REAL float
 #define SQRT sqrtf
 #define POW powf
@@ -49,6 +90,7 @@ enum { CONVERGED = 0, CONTACT = 1, MAX_ITERATIONS = 2, OUTSIDE = 3, DIVERGED = 4
 #undef SQRT
 #undef POW
 #undef SFX
+#undef HRBF_LANES
 
 #define REAL double
 #define SQRT sqrt

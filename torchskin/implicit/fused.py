@@ -61,15 +61,13 @@ def field_tables(field, dtype: torch.dtype) -> dict:  # noqa: ANN001 - SkinningF
         ],
         dim=1,
     ).contiguous()
-    soa = torch.cat([cast("centers"), cast("alpha")[..., None], cast("beta")], dim=-1)
-    pad = -soa.shape[1] % _kernels.CENTRE_PAD  # zero coefficients add exactly 0
-    soa = torch.cat([soa, soa.new_zeros(soa.shape[0], pad, 7)], dim=1)
+    soa = _kernels.hrbf_table(cast("centers"), cast("alpha"), cast("beta"))
     grids = cast("grid_values").permute(0, 2, 3, 4, 1)  # node-major (G, n, n, n, 4)
     if grids.shape[0] == 0:
         grids = torch.zeros(1, 1, 1, 1, 4, dtype=dtype)
     tables = {
         "params": params,
-        "soa": soa.transpose(1, 2).contiguous(),
+        "soa": soa,
         "poly": cast("poly").contiguous(),
         "grid_index": field.grid_index.long().contiguous(),
         "grids": grids.contiguous(),
