@@ -168,7 +168,7 @@ def _declare(library: ctypes.CDLL) -> None:
         getattr(library, f"implicit_field_{suffix}").argtypes = (
             [i64] * 5 + [ptr] * 6 + [real] * 2 + [ptr] * 3 + [cint]
         )
-        getattr(library, f"implicit_field_{suffix}").restype = cint
+        getattr(library, f"implicit_field_{suffix}").restype = None
         getattr(library, f"implicit_project_{suffix}").argtypes = (
             [i64] * 6 + [ptr] * 6 + [real] + [ptr] * 13 + [cint]
         )
@@ -589,7 +589,7 @@ def implicit_field(
     grad = torch.empty((batch, count, 3), dtype=points.dtype)
     fields, centres = tables["soa"].shape[0], tables["soa"].shape[2]
     keep = (points, posed)  # held by name: ctypes gets raw pointers
-    code = getattr(_library(), f"implicit_field_{_suffix(points.dtype)}")(
+    getattr(_library(), f"implicit_field_{_suffix(points.dtype)}")(
         batch,
         count,
         fields,
@@ -609,8 +609,6 @@ def implicit_field(
         _threads(batch * count * fields * 64),
     )
     del keep
-    if code != 0:
-        raise MemoryError("implicit_field: out of memory for the bone table")
     return value, grad
 
 

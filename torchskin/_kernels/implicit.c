@@ -27,7 +27,8 @@
  *   0-2 segment start, 3-5 segment end, 6 R, 7 inner (a R), 8 outer (b R), 9-11 offset,
  *   12 scale, 13-15 grid box low, 16-18 grid box high (unit coordinates).
  * Per-pose posed data, (B, F, POSED_PARAMS): 0-8 A^-1 (row-major), 9-11 shift (y = A^-1 x -
- *   shift), 12-14 posed middle of the capsule, 15 squared reach of its bounding sphere. */
+ *   shift), 12-14 posed middle of the capsule, 15 squared reach of its bounding sphere (the
+ *   PyTorch path's pre-filter; the lanes here run the exact capsule test on every bone). */
 #define FIELD_PARAMS 19
 #define POSED_PARAMS 16
 

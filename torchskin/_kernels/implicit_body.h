@@ -202,9 +202,8 @@ static void SFX(field_block)(const SFX(Field) *fd, int64_t b, int n, const REAL 
     }
 }
 
-/* The composed field at points (B, P, 3): value (B, P), grad (B, P, 3). Returns 0, or -1 when
- * out of memory. */
-int SFX(implicit_field)(int64_t B, int64_t P, int64_t F, int64_t N, int64_t n,
+/* The composed field at points (B, P, 3): value (B, P), grad (B, P, 3). */
+void SFX(implicit_field)(int64_t B, int64_t P, int64_t F, int64_t N, int64_t n,
                         const REAL *params, const REAL *posed, const int64_t *grid_index,
                         const REAL *soa, const REAL *poly, const REAL *grids, REAL hrbf_tiny,
                         REAL tiny, const REAL *points, REAL *value, REAL *grad, int threads)
@@ -226,7 +225,6 @@ int SFX(implicit_field)(int64_t B, int64_t P, int64_t F, int64_t N, int64_t n,
             for (int c = 0; c < 3; ++c) grad[3 * (b * P + p0 + l) + c] = out[1 + c][l];
         }
     }
-    return 0;
 }
 
 static inline int SFX(finite3)(const REAL *x)
