@@ -101,15 +101,36 @@ static void SFX(field_block)(const SFX(Field) *fd, int64_t b, int n, const REAL 
     const int64_t N = fd->N, nn = fd->n;
     REAL x[L], y[L], z[L], best[L], bx[L], by[L], bz[L];
     int8_t nan_[L];
+    /* the block's bounding sphere (finite points only): bones whose capsule sphere misses it
+     * are skipped for the whole block (a 163-joint rig tests each bone once, not per lane) */
+    REAL centre[3] = {0, 0, 0}, spread = 0;
+    int finite = 0;
     for (int l = 0; l < L; ++l) {
         REAL pad = (REAL)NAN;                       /* padding lanes are never inside */
         x[l] = l < n ? px[l] : pad; y[l] = l < n ? py[l] : pad; z[l] = l < n ? pz[l] : pad;
         nan_[l] = x[l] != x[l] || y[l] != y[l] || z[l] != z[l];
         best[l] = 0; bx[l] = by[l] = bz[l] = 0;
+        if (l < n && isfinite(x[l]) && isfinite(y[l]) && isfinite(z[l])) {
+            centre[0] += x[l]; centre[1] += y[l]; centre[2] += z[l]; ++finite;
+        }
+    }
+    if (finite) {
+        for (int c = 0; c < 3; ++c) centre[c] /= (REAL)finite;
+        for (int l = 0; l < n; ++l) {
+            if (!(isfinite(x[l]) && isfinite(y[l]) && isfinite(z[l]))) continue;
+            REAL ex = x[l] - centre[0], ey = y[l] - centre[1], ez = z[l] - centre[2];
+            REAL e2 = ex * ex + ey * ey + ez * ez;
+            spread = e2 > spread ? e2 : spread;
+        }
+        spread = SQRT(spread) * (1 + (REAL)1e-5);   /* round-off of the centroid */
     }
     for (int64_t k = 0; k < fd->F; ++k) {
         const REAL *P = fd->posed + (b * fd->F + k) * POSED_PARAMS;
         const REAL *p = fd->params + k * FIELD_PARAMS;
+        if (!finite) break;                          /* no point can be inside */
+        REAL mx = centre[0] - P[12], my = centre[1] - P[13], mz = centre[2] - P[14];
+        REAL reach = spread + SQRT(P[15]);
+        if (mx * mx + my * my + mz * mz > reach * reach) continue;  /* NaN: not skipped */
         const REAL ax = p[3] - p[0], ay = p[4] - p[1], az = p[5] - p[2];
         /* per-bone reciprocals: the lanes multiply (a division per lane costs 10x a product) */
         const REAL inv_axis2 = 1 / (ax * ax + ay * ay + az * az), inv_span = 1 / (p[8] - p[7]);
