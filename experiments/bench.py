@@ -315,9 +315,53 @@ def _implicit_variants(rings: int, segments: int, bones: int) -> tuple[dict, dic
     return fns, row
 
 
+def _implicit_character(path: str) -> tuple[dict, dict]:
+    """Implicit skinning (from DQS) of a shared model at the middle of its first clip."""
+    from torchskin.functional.dqs import dual_quaternion_skinning
+    from torchskin.implicit.methods import implicit_skinning, prepare
+    from torchskin.io import load
+
+    character = load(path)
+    start = time.perf_counter()
+    rig = prepare(character)["rig"]  # fitted once, then read from the torchskin cache
+    fit_s = time.perf_counter() - start
+    clip = character.clips[0]
+    transforms = character.skinning_transforms(clip, torch.tensor([clip.duration / 2])).float()
+    rest, weights = character.rest_vertices.float(), character.joint_weights.float()
+    indices = character.joint_indices
+
+    def frame():  # noqa: ANN202
+        base = dual_quaternion_skinning(rest, weights, transforms, indices)
+        return implicit_skinning(rig, base, transforms)
+
+    row = {
+        "model": os.path.basename(path),
+        "vertices": int(rest.shape[0]),
+        "fields": int(rig.field.num_fields),
+        "fit_or_cache_s": fit_s,
+        "iterations": int(frame()[1].iterations),
+    }
+    return {"implicit": frame}, row
+
+
+_IMPLICIT_MODEL = os.path.join(os.path.dirname(_HERE), "..", "shared", "data", "MakeHuman",
+                               "MakeHuman.glb")  # fmt: skip
+
+
 def implicit(args: argparse.Namespace) -> list[dict]:
     sizes = [(21, 16, 20)] if args.quick else [(201, 36, 20), (401, 76, 20)]
     rows = []
+    if not args.quick and os.path.exists(_IMPLICIT_MODEL):
+        fns, row = _implicit_character(_IMPLICIT_MODEL)
+        with torch.no_grad():
+            medians = round_robin(fns, max(2, args.rounds // 3), args.min_sample)
+        row["median_s"] = {name: s.median for name, s in medians.items()}
+        rows.append(row)
+        print(
+            f"implicit {row['model']} ({row['vertices']} vertices, {row['fields']} fields, "
+            f"mid-clip, {row['iterations']} iterations): "
+            f"{row['median_s']['implicit'] * 1e3:.1f} ms per frame"
+        )
     for rings, segments, bones in sizes:
         fns, row = _implicit_variants(rings, segments, bones)
         with torch.no_grad():
