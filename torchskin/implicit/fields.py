@@ -258,8 +258,8 @@ class SkinningField(torch.nn.Module):
         """Each field's posed frame: ``A^-1 (B, F, 3, 3)`` and ``shift (B, F, 3)`` with
         ``y = A^-1 x - shift`` (differentiable), and the bounding sphere of its support capsule,
         ``middle (B, F, 3)`` (the posed middle of the segment) and ``reach (B, F)`` =
-        ``(|e - s| / 2 + b R) * ||A||_F`` (the Frobenius norm bounds the spectral one, without
-        an SVD), slightly enlarged for round-off."""
+        ``(|e - s| / 2 + b R)`` times a bound of ``||A||_2`` (exact for rotations and uniform
+        scales, without an SVD), slightly enlarged for round-off."""
         frames = transforms.to(dtype)[:, self.bones]  # (B, F, 4, 4)
         linear = frames[..., :3, :3]
         inverse = self._inverse(linear)
@@ -270,7 +270,13 @@ class SkinningField(torch.nn.Module):
             linear = linear.detach()
             middle = (linear @ ((start + end) / 2)[None, :, :, None]).squeeze(-1)
             middle = middle + frames[..., :3, 3].detach()
-            stretch = torch.linalg.matrix_norm(linear)
+            # ||A||_2 = sqrt(lambda_max(A^T A)) <= sqrt(largest absolute row sum of A^T A)
+            # (Gershgorin): exactly 1 for rotations, where the Frobenius norm gives sqrt(3).
+            # Both bounds hold; the smaller is taken (an SVD costs 0.2 ms for 119 bones).
+            gram = linear.double().transpose(-1, -2) @ linear.double()
+            gershgorin = gram.abs().sum(-1).amax(-1).sqrt()
+            stretch = torch.minimum(gershgorin, torch.linalg.matrix_norm(linear.double()))
+            stretch = stretch.to(dtype)
             reach = ((end - start).norm(dim=-1) / 2 + window[1] * radius) * stretch
             reach = reach * (1 + 1e-6) + 1e-12
         return inverse, shift, middle, reach
