@@ -622,15 +622,17 @@ static double bone_terms_one(const double *m, double q[4], double g[16])
         c[4] = x[0] * x[8] - x[2] * x[6]; c[5] = x[1] * x[6] - x[0] * x[7];
         c[6] = x[1] * x[5] - x[2] * x[4]; c[7] = x[2] * x[3] - x[0] * x[5];
         c[8] = x[0] * x[4] - x[1] * x[3];
-        double dx = x[0] * c[0] + x[1] * c[1] + x[2] * c[2], nx = 0, ni = 0, change = 0;
-        for (int i = 0; i < 9; ++i) { c[i] /= dx; nx += x[i] * x[i]; ni += c[i] * c[i]; }
+        double dx = 1 / (x[0] * c[0] + x[1] * c[1] + x[2] * c[2]), nx = 0, ni = 0, change = 0;
+        for (int i = 0; i < 9; ++i) { c[i] *= dx; nx += x[i] * x[i]; ni += c[i] * c[i]; }
         double gamma = sqrt(sqrt(ni / nx));
         for (int i = 0; i < 9; ++i) {
             double next = 0.5 * (gamma * x[i] + c[i] / gamma);
             change += (next - x[i]) * (next - x[i]);
             x[i] = next;
         }
-        if (change < 1e-30) break;
+        /* quadratic convergence: after a step of |dX| < 1e-8 the error is about 1e-16, double
+         * precision, so the confirming step the 1e-30 test took is skipped */
+        if (change < 1e-16) break;
     }
     double tr = x[0] + x[4] + x[8], w, qx, qy, qz, s;
     if (tr > 0) {
