@@ -15,6 +15,7 @@
 #include <stdint.h>
 #include <string.h>
 #include <math.h>
+#include <float.h>
 #include <stdlib.h>
 #include <omp.h>
 
@@ -603,7 +604,7 @@ DQS_FORWARD_FEW(dqs_forward_few_rigid_f64, double, 1)
  * R the polar rotation of the 3x3 block A (scaled Newton, as rotation.polar_decomposition; a
  * reflection is negated), q its quaternion, G = (1/2) P(q) [A - R | t]. Computed in double.
  * transforms (B, J, 4, 4); real (J, 4, B); dual (J, 16, B). */
-static double bone_terms_one(const double *m, double q[4], double g[16])
+static double bone_terms_one(const double *m, double q[4], double g[16], double tolerance)
 {
     double a[9] = {m[0], m[1], m[2], m[4], m[5], m[6], m[8], m[9], m[10]};
     double det = a[0] * (a[4] * a[8] - a[5] * a[7]) - a[1] * (a[3] * a[8] - a[5] * a[6])
@@ -615,7 +616,15 @@ static double bone_terms_one(const double *m, double q[4], double g[16])
         double d = 1e-3 * size + 1e-30;
         x[0] += d; x[4] += d; x[8] += d;
     }
-    for (int it = 0; it < 12; ++it) {
+    /* A rotation to the input's round-off (|A^T A - I| <= tolerance, the common rigid bone) is
+     * its own polar factor to that round-off: the Newton loop is skipped */
+    double gram_error = 0;
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j) {
+            double e = a[i] * a[j] + a[3 + i] * a[3 + j] + a[6 + i] * a[6 + j] - (i == j);
+            gram_error = fabs(e) > gram_error ? fabs(e) : gram_error;
+        }
+    for (int it = 0; it < 12 && !(gram_error <= tolerance); ++it) {
         double c[9];  /* cofactor matrix: inv(x)^T = c / det(x) */
         c[0] = x[4] * x[8] - x[5] * x[7]; c[1] = x[5] * x[6] - x[3] * x[8];
         c[2] = x[3] * x[7] - x[4] * x[6]; c[3] = x[2] * x[7] - x[1] * x[8];
@@ -667,6 +676,7 @@ static double bone_terms_one(const double *m, double q[4], double g[16])
 
 /* Returns the largest |A - R| entry relative to the largest |A| entry over all bones: below
  * rounding, the G_j reduce to their translation column and the rigid kernel applies. */
+#define EPSILON_OF(REAL) (sizeof(REAL) == sizeof(float) ? FLT_EPSILON : DBL_EPSILON)
 #define BONE_TERMS(NAME, REAL)                                                                    \
 double NAME(int64_t B, int64_t J, int64_t pw, const REAL *transforms, REAL *real, REAL *dual,     \
             int pose_major, int threads)                                                           \
@@ -680,7 +690,7 @@ double NAME(int64_t B, int64_t J, int64_t pw, const REAL *transforms, REAL *real
             for (int i = 0; i < 16; ++i) m[i] = transforms[(b * J + j) * 16 + i];                 \
             for (int i = 0; i < 11; ++i)                                                          \
                 if (i % 4 != 3 && fabs(m[i]) > size) size = fabs(m[i]);                           \
-            double o = bone_terms_one(m, q, g);                                                   \
+            double o = bone_terms_one(m, q, g, 64 * (double)EPSILON_OF(REAL));                    \
             offset = o > offset ? o : offset;                                                     \
             for (int i = 0; i < 4; ++i)                                                           \
                 real[pose_major ? (b * J + j) * 4 + i                                             \
