@@ -115,7 +115,7 @@ def test_vmap_takes_the_torch_path(generator) -> None:
 
 
 @pytest.mark.parametrize("pivot", ["max_weight", "first", "running"])
-@pytest.mark.parametrize("poses", [1, 33])
+@pytest.mark.parametrize("poses", [1, 16, 33, 128])
 def test_dqs_kernel_matches_torch_path(pivot: str, poses: int, dtype, generator) -> None:
     verts, weights, indices = _rig(211, 6, 4, dtype, generator)
     transforms = random_rigid(poses, 6, dtype=dtype, generator=generator)

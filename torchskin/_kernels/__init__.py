@@ -277,8 +277,13 @@ def _suffix(dtype: torch.dtype) -> str:
 _POSE_BLOCK = 32
 
 
-def _pose_width(poses: int) -> int:
-    return min(poses, _POSE_BLOCK)
+# DQS keeps 8 accumulators per pose: at 32 poses they and the loaded rows overflow the 32 vector
+# registers; 16 fit (SMPL x 128: 1.4x faster measured, 100k x 128 the same).
+_DQS_POSE_BLOCK = 16
+
+
+def _pose_width(poses: int, block: int = _POSE_BLOCK) -> int:
+    return min(poses, block)
 
 
 def _blocked(x: torch.Tensor, width: int) -> torch.Tensor:
@@ -441,7 +446,7 @@ def dqs_forward(
     # (x.contiguous().data_ptr()) would be freed before the kernel reads it.
     transforms = transforms.contiguous()
     few = poses < _FEW_POSES
-    width = _pose_width(poses)
+    width = _pose_width(poses, _DQS_POSE_BLOCK)
     kernel = "dqs_forward_few" if few else "dqs_forward"
     if terms is None:
         blocks = -(-poses // width)
