@@ -170,7 +170,7 @@ def _declare(library: ctypes.CDLL) -> None:
         )
         getattr(library, f"implicit_field_{suffix}").restype = None
         getattr(library, f"implicit_project_{suffix}").argtypes = (
-            [i64] * 6 + [ptr] * 6 + [real] + [ptr] * 13 + [cint]
+            [i64] * 5 + [ptr] * 6 + [real] + [ptr] * 13 + [cint]
         )
         getattr(library, f"implicit_project_{suffix}").restype = cint
         getattr(library, f"smooth_contacts_{suffix}").argtypes = (
@@ -617,6 +617,31 @@ def implicit_field(
     return value, grad
 
 
+def _ring_rows(rings, dtype: torch.dtype) -> tuple[torch.Tensor, ...]:  # noqa: ANN001
+    """The padded rings as compressed rows for the projection loop: ``(offsets (V + 1),
+    neighbours (E,), weights (E,), relaxable (V,) uint8)`` of the real neighbours (``rings.mask``),
+    in their row order. Cached on the rings' neighbour tensor, rebuilt when a tensor is
+    replaced or edited in place."""
+    # the other tensors are held, not their ids (a freed tensor's id can come back)
+    others = (rings.mask, rings.weights, rings.relaxable)
+    versions = (dtype, rings.neighbours._version, *(t._version for t in others))
+    cached = getattr(rings.neighbours, "_torchskin_ring_rows", None)
+    if cached is not None and cached[1] == versions:
+        if all(a is b for a, b in zip(cached[0], others, strict=True)):
+            return cached[2]
+    mask = rings.mask.bool()
+    offsets = torch.zeros(mask.shape[0] + 1, dtype=torch.int64)
+    offsets[1:] = mask.sum(1).cumsum(0)
+    rows = (
+        offsets,
+        rings.neighbours.long()[mask].contiguous(),
+        rings.weights.to(dtype)[mask].contiguous(),
+        rings.relaxable.to(torch.uint8).contiguous(),
+    )
+    rings.neighbours._torchskin_ring_rows = (others, versions, rows)
+    return rows
+
+
 def implicit_project(
     vertices: torch.Tensor,
     iso: torch.Tensor,
@@ -640,14 +665,9 @@ def implicit_project(
         normals = normals.to(dtype).contiguous()
     if max_step is not None:
         max_step = max_step.to(dtype).expand(batch, count).contiguous()
-    neighbours = ring_weights = relaxable = valence = None
-    width = 0
+    offsets = neighbours = ring_weights = relaxable = None
     if rings is not None:
-        neighbours = rings.neighbours.long().contiguous()
-        ring_weights = rings.weights.to(dtype).contiguous()
-        relaxable = rings.relaxable.to(torch.uint8).contiguous()
-        valence = rings.valence.long().contiguous()
-        width = neighbours.shape[1]
+        offsets, neighbours, ring_weights, relaxable = _ring_rows(rings, dtype)
     numbers = torch.tensor(
         [
             options["step"],
@@ -667,7 +687,7 @@ def implicit_project(
     initial = torch.empty((batch, count), dtype=dtype)
     done = torch.zeros(batch, dtype=torch.int64)
     fields, centres = tables["soa"].shape[0], tables["soa"].shape[2]
-    keep = (posed, iso, normals, max_step, neighbours, ring_weights, relaxable, valence)
+    keep = (posed, iso, normals, max_step, offsets, neighbours, ring_weights, relaxable)
     keep += (numbers, flags)
     code = getattr(_library(), f"implicit_project_{_suffix(dtype)}")(
         batch,
@@ -675,7 +695,6 @@ def implicit_project(
         fields,
         centres,
         tables["grids"].shape[-2],
-        width,
         tables["params"].data_ptr(),
         posed.data_ptr(),
         tables["grid_index"].data_ptr(),
@@ -687,10 +706,10 @@ def implicit_project(
         iso.data_ptr(),
         _pointer(normals),
         _pointer(max_step),
+        _pointer(offsets),
         _pointer(neighbours),
         _pointer(ring_weights),
         _pointer(relaxable),
-        _pointer(valence),
         numbers.data_ptr(),
         flags.data_ptr(),
         status.data_ptr(),

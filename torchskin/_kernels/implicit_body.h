@@ -254,17 +254,19 @@ static inline int SFX(finite3)(const REAL *x)
 }
 
 /* projection.py, project_to_iso: the iteration loop, in place on v (B, V, 3). iso (B, V);
- * normals (B, V, 3) or NULL; max_step (B, V) or NULL; rings: neighbours (V, M) int64 (the
- * valence (V,) real entries first), ring weights (V, M), relaxable (V,) uint8, or neighbours
- * NULL. The field is evaluated POINT_BLOCK active vertices at a time. Writes status (B, V) int8,
+ * normals (B, V, 3) or NULL; max_step (B, V) or NULL; rings as compressed rows, vertex i's
+ * neighbours neighbours[offsets[i] .. offsets[i + 1]) with their ring weights (offsets (V + 1)
+ * int64; the padded (V, M) rings stream M entries per vertex: 30k vertices with caps of valence
+ * 76 read 28 MB per iteration), relaxable (V,) uint8, or offsets NULL. The field is evaluated
+ * POINT_BLOCK active vertices at a time. Writes status (B, V) int8,
  * initial residual (B, V) and the iterations run per pose (B,). Returns 0, or -1 when out of
  * memory. */
-int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n, int64_t M,
+int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
                           const REAL *params, const REAL *posed, const int64_t *grid_index,
                           const REAL *soa, const REAL *poly, const REAL *grids, REAL hrbf_tiny,
                           REAL *v, const REAL *iso, const REAL *normals, const REAL *max_step,
-                          const int64_t *neighbours, const REAL *ring_weights,
-                          const uint8_t *relaxable, const int64_t *valence,
+                          const int64_t *offsets, const int64_t *neighbours,
+                          const REAL *ring_weights, const uint8_t *relaxable,
                           const double *options,
                           const int64_t *flags, int8_t *status, REAL *initial, int64_t *done,
                           int threads)
@@ -278,7 +280,7 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
     const REAL min_gradient = (REAL)options[OPT_MIN_GRADIENT];
     const REAL divergence = (REAL)options[OPT_DIVERGENCE];
     const int64_t iterations = flags[FLAG_ITERATIONS], rollback = flags[FLAG_ROLLBACK];
-    const int relax = flags[FLAG_RELAX] && neighbours != NULL;
+    const int relax = flags[FLAG_RELAX] && offsets != NULL;
     REAL *work = (REAL *)malloc(sizeof(REAL) * (size_t)(17 * V + 1));
     uint8_t *active = (uint8_t *)malloc((size_t)V + 1);
     int64_t *listed = (int64_t *)malloc(sizeof(int64_t) * (size_t)(V + 1));
@@ -300,12 +302,14 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
             }
         }
         done[b] = 0;
+        /* The active vertices, in order: every pass below visits only them (a frozen vertex's
+         * position and `moved` entry stay as it left them), so the late iterations, when a few
+         * stragglers are left, cost little (30k vertices: relaxation 33 -> a few ms). */
+        int64_t count = V;
+        for (int64_t i = 0; i < V; ++i) listed[i] = i;
         for (int64_t it = 0; it <= iterations; ++it) {
             int any = 0;
             /* The field at the active vertices, POINT_BLOCK of them at a time. */
-            int64_t count = 0;
-            for (int64_t i = 0; i < V; ++i)
-                if (active[i]) listed[count++] = i;
             const int64_t groups = (count + POINT_BLOCK - 1) / POINT_BLOCK;
 #pragma omp parallel for schedule(dynamic, 4) num_threads(threads) if (threads > 1)
             for (int64_t group = 0; group < groups; ++group) {
@@ -323,13 +327,9 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
             }
             /* Evaluate, classify, roll back contacts, take the clamped Newton step. */
 #pragma omp parallel for schedule(dynamic, 64) reduction(|| : any) num_threads(threads) if (threads > 1)
-            for (int64_t i = 0; i < V; ++i) {
+            for (int64_t t = 0; t < count; ++t) {
+                const int64_t i = listed[t];
                 REAL *x = vb + 3 * i;
-                if (!active[i]) {
-                    for (int c = 0; c < 3; ++c) moved[3 * i + c] = x[c];
-                    mu[i] = 0;
-                    continue;
-                }
                 const REAL *g = field_grad + 3 * i;
                 REAL f = field_value[i];
                 REAL residual = isob[i] - f, absolute = fabs(residual);
@@ -387,20 +387,19 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
             done[b] = it + 1;
             /* Jacobi tangential relaxation from the stepped mesh (mesh_ops.relax_tangential). */
 #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
-            for (int64_t i = 0; i < V; ++i) {
+            for (int64_t t = 0; t < count; ++t) {
+                const int64_t i = listed[t];
                 if (!active[i]) continue;
                 REAL *x = vb + 3 * i;
                 const REAL *mi = moved + 3 * i, *d = direction + 3 * i;
                 for (int c = 0; c < 3; ++c) previous_v[3 * i + c] = x[c];
                 if (relax && relaxable[i]) {
                     REAL sum[3] = {0, 0, 0};
-                    /* the real neighbours come first; padding would add exact zeros (weight 0,
-                     * and it points at the vertex itself) */
-                    for (int64_t m = 0; m < valence[i]; ++m) {
-                        const REAL *q = moved + 3 * neighbours[i * M + m];
+                    for (int64_t e = offsets[i]; e < offsets[i + 1]; ++e) {
+                        const REAL *q = moved + 3 * neighbours[e];
                         REAL o[3] = {q[0] - mi[0], q[1] - mi[1], q[2] - mi[2]};
                         REAL along = o[0] * d[0] + o[1] * d[1] + o[2] * d[2];
-                        REAL w = ring_weights[i * M + m];
+                        REAL w = ring_weights[e];
                         for (int c = 0; c < 3; ++c) sum[c] = sum[c] + w * (o[c] - along * d[c]);
                     }
                     for (int c = 0; c < 3; ++c) {
@@ -412,6 +411,10 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
                 }
                 for (int c = 0; c < 3; ++c) previous_direction[3 * i + c] = d[c];
             }
+            int64_t kept = 0;
+            for (int64_t t = 0; t < count; ++t)
+                if (active[listed[t]]) listed[kept++] = listed[t];
+            count = kept;
         }
     }
     free(work);
