@@ -581,6 +581,24 @@ def _pointer(tensor: torch.Tensor | None) -> int | None:
     return None if tensor is None else tensor.data_ptr()
 
 
+def _field_arguments(tables: dict, posed: torch.Tensor) -> tuple:
+    """The field's leading C arguments (implicit_body.h, field_data): F, N, n, then the tables'
+    pointers and the HRBF floor."""
+    soa, grids = tables["soa"], tables["grids"]
+    return (
+        soa.shape[0],
+        soa.shape[2],
+        grids.shape[-2],
+        tables["params"].data_ptr(),
+        posed.data_ptr(),
+        tables["grid_index"].data_ptr(),
+        soa.data_ptr(),
+        tables["poly"].data_ptr(),
+        grids.data_ptr(),
+        tables["hrbf_tiny"],
+    )
+
+
 def implicit_field(
     points: torch.Tensor, tables: dict, posed: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -592,21 +610,12 @@ def implicit_field(
     batch, count = points.shape[:2]
     value = torch.empty((batch, count), dtype=points.dtype)
     grad = torch.empty((batch, count, 3), dtype=points.dtype)
-    fields, centres = tables["soa"].shape[0], tables["soa"].shape[2]
+    fields = tables["soa"].shape[0]
     keep = (points, posed)  # held by name: ctypes gets raw pointers
     getattr(_library(), f"implicit_field_{_suffix(points.dtype)}")(
         batch,
         count,
-        fields,
-        centres,
-        tables["grids"].shape[-2],
-        tables["params"].data_ptr(),
-        posed.data_ptr(),
-        tables["grid_index"].data_ptr(),
-        tables["soa"].data_ptr(),
-        tables["poly"].data_ptr(),
-        tables["grids"].data_ptr(),
-        tables["hrbf_tiny"],
+        *_field_arguments(tables, posed),
         tables["tiny"],
         points.data_ptr(),
         value.data_ptr(),
@@ -686,22 +695,13 @@ def implicit_project(
     status = torch.empty((batch, count), dtype=torch.int8)
     initial = torch.empty((batch, count), dtype=dtype)
     done = torch.zeros(batch, dtype=torch.int64)
-    fields, centres = tables["soa"].shape[0], tables["soa"].shape[2]
+    fields = tables["soa"].shape[0]
     keep = (posed, iso, normals, max_step, offsets, neighbours, ring_weights, relaxable)
     keep += (numbers, flags)
     code = getattr(_library(), f"implicit_project_{_suffix(dtype)}")(
         batch,
         count,
-        fields,
-        centres,
-        tables["grids"].shape[-2],
-        tables["params"].data_ptr(),
-        posed.data_ptr(),
-        tables["grid_index"].data_ptr(),
-        tables["soa"].data_ptr(),
-        tables["poly"].data_ptr(),
-        tables["grids"].data_ptr(),
-        tables["hrbf_tiny"],
+        *_field_arguments(tables, posed),
         v.data_ptr(),
         iso.data_ptr(),
         _pointer(normals),
