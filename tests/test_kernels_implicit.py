@@ -270,3 +270,27 @@ def test_fused_tables_follow_in_place_edits() -> None:
         reference = field.evaluate(points, transforms)[0]
     assert not torch.allclose(before, after)
     torch.testing.assert_close(after, reference, rtol=0, atol=1e-12)
+
+
+def test_ring_rows_follow_in_place_edits(rig) -> None:  # noqa: ANN001
+    """The loop's compressed rings are cached; an in-place edit of the ring weights rebuilds
+    them, and the tensors themselves carry nothing extra (nothing leaks into a state dict)."""
+    rig_, weights, indices = rig
+    transforms = _bend(POSES)
+    base = linear_blend_skinning(rig_.rest, weights, transforms, indices)
+    before = implicit_skinning(rig_, base, transforms)[0]
+    rings = rig_.rings
+    saved = rings.weights.clone()
+    try:
+        with torch.no_grad():  # uniform weights over each vertex's real neighbours
+            uniform = rings.mask.to(saved.dtype) / rings.mask.sum(1, keepdim=True).clamp_min(1)
+            rings.weights.copy_(torch.where(rings.relaxable[:, None], uniform, saved))
+        after = implicit_skinning(rig_, base, transforms)[0]
+        with _kernels.use_kernels(False):
+            reference = implicit_skinning(rig_, base, transforms)[0]
+    finally:
+        with torch.no_grad():
+            rings.weights.copy_(saved)
+    assert not torch.allclose(before, after)
+    torch.testing.assert_close(after, reference, rtol=0, atol=1e-10)
+    assert not any(name.startswith("_torchskin") for name in vars(rings.neighbours))

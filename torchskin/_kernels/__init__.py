@@ -27,6 +27,7 @@ import shutil
 import subprocess
 import tempfile
 import threading
+import weakref
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -626,18 +627,22 @@ def implicit_field(
     return value, grad
 
 
+# _ring_rows's cache: id(neighbours) -> (weakref to it, the other tensors, versions, rows). Kept
+# here, not on the tensors: an attribute would travel into users' saved state dicts.
+_RING_ROWS: dict = {}
+
+
 def _ring_rows(rings, dtype: torch.dtype) -> tuple[torch.Tensor, ...]:  # noqa: ANN001
     """The padded rings as compressed rows for the projection loop: ``(offsets (V + 1),
     neighbours (E,), weights (E,), relaxable (V,) uint8)`` of the real neighbours (``rings.mask``),
-    in their row order. Cached on the rings' neighbour tensor, rebuilt when a tensor is
-    replaced or edited in place."""
-    # the other tensors are held, not their ids (a freed tensor's id can come back)
-    others = (rings.mask, rings.weights, rings.relaxable)
+    in their row order. Cached per neighbour tensor, rebuilt when a tensor is replaced or edited
+    in place."""
+    others = (rings.mask, rings.weights, rings.relaxable)  # held, not their ids (ids recur)
     versions = (dtype, rings.neighbours._version, *(t._version for t in others))
-    cached = getattr(rings.neighbours, "_torchskin_ring_rows", None)
-    if cached is not None and cached[1] == versions:
-        if all(a is b for a, b in zip(cached[0], others, strict=True)):
-            return cached[2]
+    cached = _RING_ROWS.get(id(rings.neighbours))
+    if cached is not None and cached[0]() is rings.neighbours and cached[2] == versions:
+        if all(a is b for a, b in zip(cached[1], others, strict=True)):
+            return cached[3]
     mask = rings.mask.bool()
     offsets = torch.zeros(mask.shape[0] + 1, dtype=torch.int64)
     offsets[1:] = mask.sum(1).cumsum(0)
@@ -647,7 +652,9 @@ def _ring_rows(rings, dtype: torch.dtype) -> tuple[torch.Tensor, ...]:  # noqa: 
         rings.weights.to(dtype)[mask].contiguous(),
         rings.relaxable.to(torch.uint8).contiguous(),
     )
-    rings.neighbours._torchskin_ring_rows = (others, versions, rows)
+    for key in [k for k, entry in _RING_ROWS.items() if entry[0]() is None]:
+        del _RING_ROWS[key]  # rings that are gone
+    _RING_ROWS[id(rings.neighbours)] = (weakref.ref(rings.neighbours), others, versions, rows)
     return rows
 
 
