@@ -48,8 +48,8 @@ def kernel_transforms(
 ) -> tuple[int, torch.Tensor]:
     """``(J, transforms (B, J, 4, 4))`` for a kernel call: the shape and dtype checked against the
     rest data, leading dimensions flattened (the same tensor when there was one). The common
-    ``(B, J, 4, 4)`` case of the rest data's dtype is checked inline: a one-pose call takes about
-    50 us, and the general checks and reshapes had taken 10 of them."""
+    ``(B, J, 4, 4)`` case of the rest data's dtype is checked inline: a one-pose SMPL call takes
+    35-60 us, and the general checks and reshapes had added about 10."""
     shape = transforms.shape
     if len(shape) == 4 and shape[2] == 4 and shape[3] == 4:
         if transforms.dtype == rest_vertices.dtype:
