@@ -15,7 +15,8 @@ Sections (float32, CPU, ``--threads`` torch threads, OpenBLAS pinned to 1 thread
 - ``hrbf``: HRBF value + gradient (float32) at the sizes of shared/notes/performance.md, the
   fused kernel against the eager matrix form, in G (point, centre) pairs/s;
 - ``implicit``: implicit skinning of a 20-bone tube at about 7k and 30k vertices, bent at every
-  joint: field fit time, then LBS, DQS and implicit (from DQS) per frame in one run;
+  joint: field fit time, then LBS, DQS and implicit (from DQS) per frame in one run, with the
+  fields baked into grids and with full Newton steps (``step=1``) as variants;
 - ``memory``: the peak resident growth of one forward at 100k x 64, B = 64, beyond its output,
   for our paths and the smplx-style per-influence peer, each in a fresh process.
 
@@ -268,6 +269,7 @@ def _implicit_variants(rings: int, segments: int, bones: int) -> tuple[dict, dic
     """LBS, DQS and implicit closures for one bent tube, and the fit time."""
     from _rigs import skinning_transforms, tube_rig
 
+    from torchskin.implicit.projection import CONTACT
     from torchskin.nn import ImplicitSkinning
 
     rig = tube_rig(rings=rings, segments=segments, bones=bones, length=4.0, dtype=torch.float32)
@@ -292,8 +294,17 @@ def _implicit_variants(rings: int, segments: int, bones: int) -> tuple[dict, dic
         "dqs", rig.verts, torch.as_tensor(rig.faces), weights, None,
         torch.tensor(rig.parents), rig.joints, field=field,
     )  # fmt: skip
+    # Full Newton steps (sigma = 1) instead of the notes' damped 0.35: the same fields, about
+    # 4 iterations instead of 17-20; a different schedule, so slightly different vertices.
+    newton = ImplicitSkinning(
+        "dqs", rig.verts, torch.as_tensor(rig.faces), weights, None,
+        torch.tensor(rig.parents), rig.joints, field=layer.field, step=1.0,
+    )  # fmt: skip
     with torch.no_grad():
-        offset = (gridded(transforms) - layer(transforms)).norm(dim=-1)
+        exact, exact_result = layer.project(transforms)
+        offset = (gridded(transforms) - exact).norm(dim=-1)
+        newton_vertices, newton_result = newton.project(transforms)
+        newton_offset = (newton_vertices - exact).norm(dim=-1)
     lbs = LinearBlendSkinning(rig.verts, weights)
     dqs = DualQuaternionSkinning(rig.verts, weights)
     fns = {
@@ -301,6 +312,7 @@ def _implicit_variants(rings: int, segments: int, bones: int) -> tuple[dict, dic
         "dqs": lambda: dqs(transforms),
         "implicit": lambda: layer(transforms),
         f"implicit_grid{_GRID_RESOLUTION}": lambda: gridded(transforms),
+        "implicit_newton": lambda: newton(transforms),
     }
     row = {
         "vertices": rig.verts.shape[0],
@@ -311,6 +323,12 @@ def _implicit_variants(rings: int, segments: int, bones: int) -> tuple[dict, dic
         # grid against exact result, per vertex, in tube radii (0.2)
         "grid_offset_mean_radii": float(offset.mean()) / 0.2,
         "grid_offset_max_radii": float(offset.max()) / 0.2,
+        "iterations": exact_result.iterations,
+        "contacts": int((exact_result.status == CONTACT).sum()),
+        "newton_iterations": newton_result.iterations,
+        "newton_contacts": int((newton_result.status == CONTACT).sum()),
+        "newton_offset_mean_radii": float(newton_offset.mean()) / 0.2,
+        "newton_offset_max_radii": float(newton_offset.max()) / 0.2,
     }
     return fns, row
 
@@ -373,7 +391,11 @@ def implicit(args: argparse.Namespace) -> list[dict]:
             f"implicit tube {row['vertices']} vertices, {bones} bones: fit {row['fit_s']:.2f} s "
             f"(+ {row['grid_build_s']:.2f} s for {row['grid_resolution']}^3 grids, which move "
             f"vertices by {row['grid_offset_mean_radii']:.4f} radii on average, "
-            f"{row['grid_offset_max_radii']:.3f} at most); per frame {ms}"
+            f"{row['grid_offset_max_radii']:.3f} at most); {row['iterations']} iterations, "
+            f"{row['contacts']} contacts; newton (step 1): {row['newton_iterations']} "
+            f"iterations, {row['newton_contacts']} contacts, vertices moved by "
+            f"{row['newton_offset_mean_radii']:.4f} radii on average, "
+            f"{row['newton_offset_max_radii']:.3f} at most; per frame {ms}"
         )
     return rows
 

@@ -192,9 +192,7 @@ def build_variants(rig: dict, setup_reps: int, layout: str) -> tuple[dict, dict,
     setup["skinning_matrix"] = t
     X_coalesced, setup["X_coalesce"] = timed(X.coalesce, setup_reps)
     X_csr, setup["X_to_sparse_csr"] = timed(X.to_sparse_csr, setup_reps)
-    layer, setup["ts_layer_build"] = timed(
-        lambda: LinearBlendSkinning(verts, w, idx), setup_reps
-    )
+    layer, setup["ts_layer_build"] = timed(lambda: LinearBlendSkinning(verts, w, idx), setup_reps)
 
     fns: dict[str, Callable[[], torch.Tensor | np.ndarray]] = {
         "smplx_style": lambda: smplx_style(verts, dense, T),

@@ -37,9 +37,7 @@ def test_chunked_paths_equal_one_call(rig, monkeypatch) -> None:  # noqa: ANN001
     calls = []
     original = _chunks.pose_step
     monkeypatch.setattr(_chunks, "ELEMENT_BUDGET", 1)  # one pose per chunk
-    monkeypatch.setattr(
-        _chunks, "pose_step", lambda *a, **k: calls.append(1) or original(*a, **k)
-    )
+    monkeypatch.setattr(_chunks, "pose_step", lambda *a, **k: calls.append(1) or original(*a, **k))
     chunked = _skin_all(rig)
     assert calls  # the chunked route ran
     for a, b in zip(whole, chunked, strict=True):

@@ -88,9 +88,7 @@ def test_lbs_kernel_gradcheck(generator) -> None:
     verts, weights, indices = _rig(11, 4, 3, torch.float64, generator)
     transforms = _affine(5, 4, torch.float64, generator)
     inputs = tuple(x.clone().requires_grad_() for x in (verts, weights, transforms))
-    assert torch.autograd.gradcheck(
-        lambda v, w, t: _kernels.lbs_forward(v, w, indices, t), inputs
-    )
+    assert torch.autograd.gradcheck(lambda v, w, t: _kernels.lbs_forward(v, w, indices, t), inputs)
 
 
 def test_lbs_layer_uses_kernel_and_matches(generator) -> None:
@@ -317,3 +315,24 @@ def test_loaded_state_dicts_rebuild_the_derived_tables(generator) -> None:
         with _kernels.use_kernels(False):
             assert_close(target(transforms), source(transforms))
         assert_close(pickle.loads(pickle.dumps(source))(transforms), source(transforms))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("welded", [False, True])
+def test_vertex_normals_kernel_equals_pytorch(dtype: torch.dtype, welded: bool, generator) -> None:
+    from torchskin.functional.normals import vertex_normals
+
+    verts = torch.randn(3, 2, 40, 3, dtype=dtype, generator=generator)  # (..., V, 3) batches
+    faces = torch.randint(0, 39, (70, 3), generator=generator)  # vertex 39 has no face
+    index_map = torch.arange(40) // 2 if welded else None  # pairs share a welded normal
+    fused = vertex_normals(verts, faces, index_map=index_map)
+    with _kernels.use_kernels(False):
+        plain = vertex_normals(verts, faces, index_map=index_map)
+    assert fused.shape == plain.shape == verts.shape
+    assert_close(fused, plain, atol=20 * torch.finfo(dtype).eps, rtol=0)
+    if not welded:
+        assert bool((fused[..., 39, :] == 0).all())
+    # gradients wanted: the PyTorch path, and it differentiates
+    leaf = verts[0, 0].clone().requires_grad_()
+    vertex_normals(leaf, faces, index_map=index_map).sum().backward()
+    assert leaf.grad is not None and bool(torch.isfinite(leaf.grad).all())

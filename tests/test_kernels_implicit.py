@@ -14,7 +14,7 @@ from torchskin.implicit.fields import fit_skinning_field
 from torchskin.implicit.fused import FusedField, fused_field
 from torchskin.implicit.mesh_ops import smooth_contacts
 from torchskin.implicit.methods import implicit_rig, implicit_skinning
-from torchskin.implicit.projection import OUTSIDE, project_to_iso
+from torchskin.implicit.projection import CONTACT, OUTSIDE, project_to_iso
 
 pytestmark = pytest.mark.skipif(
     _kernels._library() is None, reason=f"fused kernels unavailable: {_kernels._STATE['error']}"
@@ -122,6 +122,31 @@ def test_fused_projection_equals_pytorch_in_float64(rig, options) -> None:  # no
     torch.testing.assert_close(r1.residual, r2.residual, rtol=0, atol=1e-11)
     torch.testing.assert_close(r1.initial_residual, r2.initial_residual, rtol=0, atol=1e-12)
     torch.testing.assert_close(r1.band, r2.band, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"contact_rollback": True},
+        {"contact_rollback": "auto"},
+        {"contact_rollback": True, "smoothing": 0},
+    ],
+)
+@pytest.mark.parametrize("kernels", [True, False])
+def test_final_residual_is_the_field_at_the_returned_vertices(rig, options, kernels) -> None:  # noqa: ANN001
+    """The final residual reuses the loop's last values where a vertex has not moved since; the
+    rolled-back contacts and the smoothed band must be evaluated again."""
+    rig_, weights, indices = rig
+    transforms = _bend(POSES)
+    base = linear_blend_skinning(rig_.rest.double(), weights.double(), transforms, indices)
+    with _kernels.use_kernels(kernels):
+        _, result = implicit_skinning(rig_, base, transforms, **options)
+    assert int((result.status == CONTACT).sum()) > 0
+    assert (float(result.band.max()) > 0) == (options.get("smoothing") != 0)
+    with _kernels.use_kernels(False):
+        values, _ = rig_.field.evaluate(result.vertices, transforms)
+    expected = (rig_.iso.double() - values).abs()
+    torch.testing.assert_close(result.residual, expected, rtol=0, atol=1e-13)
 
 
 def test_fused_projection_float32_is_float32_round_off(rig) -> None:  # noqa: ANN001

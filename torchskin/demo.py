@@ -33,12 +33,13 @@ from typing import Any
 import numpy as np
 import torch
 
+from .functional.normals import vertex_normals
+
 __all__ = [
     "DemoResult",
     "run_demo",
     "self_penetration",
     "signed_volume",
-    "vertex_normals",
     "winding_numbers",
 ]
 
@@ -52,16 +53,6 @@ def signed_volume(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     tri = vertices[..., faces, :]  # (..., F, 3, 3)
     det = torch.linalg.det(tri)
     return det.sum(-1) / 6.0
-
-
-def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """Unit area-weighted vertex normals, ``(..., V, 3)``."""
-    tri = vertices[..., faces, :]
-    normals = torch.linalg.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :])
-    accum = torch.zeros_like(vertices)
-    for corner in range(3):
-        accum = accum.index_add(-2, faces[:, corner], normals)
-    return torch.nn.functional.normalize(accum, dim=-1)
 
 
 def winding_numbers(

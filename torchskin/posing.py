@@ -142,9 +142,7 @@ def _dqs_lbs_mix(  # noqa: ANN202 - registry signature
     bone_frames="none",  # noqa: ANN001, ARG001 - read by _bone_frames
     bind_matrices=None,  # noqa: ANN001
 ):
-    return blended_skinning(
-        rest, weights, transforms, mix, indices, pivot, nonrigid, bind_matrices
-    )
+    return blended_skinning(rest, weights, transforms, mix, indices, pivot, nonrigid, bind_matrices)
 
 
 def _joint_label(names: Sequence[str] | None, joint: int) -> str:

@@ -47,10 +47,11 @@ __all__ = [
     "implicit_field",
     "implicit_project",
     "smooth_contacts",
+    "vertex_normals",
 ]
 
 _HERE = Path(__file__).parent
-_SOURCES = (_HERE / "skinning.c", _HERE / "implicit.c")
+_SOURCES = (_HERE / "skinning.c", _HERE / "implicit.c", _HERE / "mesh.c")
 _HEADERS = (_HERE / "implicit_body.h",)
 _FLAGS = (
     "-O3",
@@ -171,13 +172,17 @@ def _declare(library: ctypes.CDLL) -> None:
         )
         getattr(library, f"implicit_field_{suffix}").restype = None
         getattr(library, f"implicit_project_{suffix}").argtypes = (
-            [i64] * 5 + [ptr] * 6 + [real] + [ptr] * 13 + [cint]
+            [i64] * 5 + [ptr] * 6 + [real] + [ptr] * 14 + [cint]
         )
         getattr(library, f"implicit_project_{suffix}").restype = cint
         getattr(library, f"smooth_contacts_{suffix}").argtypes = (
             [i64] * 3 + [ptr] * 6 + [i64] * 2 + [ptr] + [cint]
         )
         getattr(library, f"smooth_contacts_{suffix}").restype = cint
+        getattr(library, f"vertex_normals_{suffix}").argtypes = (
+            [i64] * 4 + [ptr] * 3 + [real] + [ptr] + [cint]
+        )
+        getattr(library, f"vertex_normals_{suffix}").restype = None
 
 
 def _declare_helpers(library: ctypes.CDLL) -> None:
@@ -668,10 +673,11 @@ def implicit_project(
     max_step: torch.Tensor | None,
     rings,  # noqa: ANN001 - RestNeighbourhood or None
     rollback: int,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, int]:
     """The iteration loop of :func:`torchskin.implicit.projection.project_to_iso` for a field of
     :func:`implicit_field`: ``(vertices (B, V, 3), status (B, V) int8, initial residual (B, V),
-    iterations run)``. ``options`` are the checked projection options; ``rollback`` 0 (never),
+    last values (B, V), iterations run)``, the last values NaN where the returned position is not
+    the one last evaluated. ``options`` are the checked projection options; ``rollback`` 0 (never),
     1 (always), 2 (auto, with ``normals``). No autograd."""
     dtype = vertices.dtype
     batch, count = vertices.shape[:2]
@@ -701,6 +707,7 @@ def implicit_project(
     )
     status = torch.empty((batch, count), dtype=torch.int8)
     initial = torch.empty((batch, count), dtype=dtype)
+    last = torch.empty((batch, count), dtype=dtype)
     done = torch.zeros(batch, dtype=torch.int64)
     fields = tables["soa"].shape[0]
     keep = (posed, iso, normals, max_step, offsets, neighbours, ring_weights, relaxable)
@@ -721,13 +728,14 @@ def implicit_project(
         flags.data_ptr(),
         status.data_ptr(),
         initial.data_ptr(),
+        last.data_ptr(),
         done.data_ptr(),
         _threads(count * fields * 64),
     )
     del keep
     if code != 0:
         raise MemoryError("implicit_project: out of memory for the work buffers")
-    return v, status, initial, int(done.max()) if batch else 0
+    return v, status, initial, last, int(done.max()) if batch else 0
 
 
 def smooth_contacts(
@@ -770,3 +778,30 @@ def smooth_contacts(
     if code != 0:
         raise MemoryError("smooth_contacts: out of memory for the work buffers")
     return v, band
+
+
+def vertex_normals(
+    vertices: torch.Tensor, faces: torch.Tensor, targets: torch.Tensor, slots: int, eps: float
+) -> torch.Tensor:
+    """:func:`torchskin.functional.normals.vertex_normals` with area weighting on ``(B, V, 3)``
+    vertices: ``(B, slots, 3)``, face ``f``'s cross product added to the slots ``targets[f]``
+    (``(F, 3)``, checked) and each sum divided by ``max(|sum|, eps)``. No autograd."""
+    dtype = vertices.dtype
+    batch, count = vertices.shape[:2]
+    v = vertices.contiguous()
+    faces = faces.long().contiguous()
+    targets = targets.long().contiguous()
+    out = torch.empty((batch, slots, 3), dtype=dtype)
+    getattr(_library(), f"vertex_normals_{_suffix(dtype)}")(
+        batch,
+        count,
+        faces.shape[0],
+        slots,
+        v.data_ptr(),
+        faces.data_ptr(),
+        targets.data_ptr(),
+        eps,
+        out.data_ptr(),
+        _threads(batch * faces.shape[0] * 16) if batch > 1 else 1,
+    )
+    return out

@@ -259,8 +259,9 @@ static inline int SFX(finite3)(const REAL *x)
  * int64; the padded (V, M) rings stream M entries per vertex: 30k vertices with caps of valence
  * 76 read 28 MB per iteration), relaxable (V,) uint8, or offsets NULL. The field is evaluated
  * POINT_BLOCK active vertices at a time. Writes status (B, V) int8,
- * initial residual (B, V) and the iterations run per pose (B,). Returns 0, or -1 when out of
- * memory. */
+ * initial residual (B, V), the field value each vertex had at its last evaluation (B, V), NaN
+ * where a rollback moved it since, and the iterations run per pose (B,). Returns 0, or -1 when
+ * out of memory. */
 int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
                           const REAL *params, const REAL *posed, const int64_t *grid_index,
                           const REAL *soa, const REAL *poly, const REAL *grids, REAL hrbf_tiny,
@@ -268,8 +269,8 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
                           const int64_t *offsets, const int64_t *neighbours,
                           const REAL *ring_weights, const uint8_t *relaxable,
                           const double *options,
-                          const int64_t *flags, int8_t *status, REAL *initial, int64_t *done,
-                          int threads)
+                          const int64_t *flags, int8_t *status, REAL *initial, REAL *last,
+                          int64_t *done, int threads)
 {
     const REAL tiny = (REAL)options[OPT_TINY];
     SFX(Field) fd = SFX(field_data)(F, N, n, params, posed, grid_index, soa, poly, grids,
@@ -293,7 +294,7 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
         const REAL *isob = iso + b * V, *nb = normals ? normals + 3 * b * V : NULL;
         const REAL *limit = max_step ? max_step + b * V : NULL;
         int8_t *st = status + b * V;
-        REAL *init = initial + b * V;
+        REAL *init = initial + b * V, *lastb = last + b * V;
         for (int64_t i = 0; i < V; ++i) {
             active[i] = 1; st[i] = MAX_ITERATIONS;
             for (int c = 0; c < 3; ++c) {
@@ -335,6 +336,7 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
                 REAL residual = isob[i] - f, absolute = fabs(residual);
                 REAL gsq = g[0] * g[0] + g[1] * g[1] + g[2] * g[2];
                 if (it == 0) init[i] = absolute;
+                lastb[i] = f;
                 int finite = isfinite(f) && SFX(finite3)(g) && SFX(finite3)(x);
                 int diverged = !finite || absolute > divergence * init[i] + tolerance;
                 int converged = !diverged && absolute < tolerance;
@@ -350,12 +352,15 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
                 if (diverged) st[i] = DIVERGED;
                 if (contact && rollback == 1) {
                     for (int c = 0; c < 3; ++c) x[c] = previous_v[3 * i + c];
+                    lastb[i] = (REAL)NAN;
                 } else if (contact && rollback == 2 && nb) {
                     const REAL *ni = nb + 3 * i;
                     REAL before = -(pd[0] * ni[0] + pd[1] * ni[1] + pd[2] * ni[2]);
                     REAL after = -(d[0] * ni[0] + d[1] * ni[1] + d[2] * ni[2]);
-                    if (after < before)
+                    if (after < before) {
                         for (int c = 0; c < 3; ++c) x[c] = previous_v[3 * i + c];
+                        lastb[i] = (REAL)NAN;
+                    }
                 }
                 if (converged || contact || outside || diverged) {
                     active[i] = 0;

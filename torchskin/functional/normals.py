@@ -47,6 +47,7 @@ from typing import NamedTuple
 
 import torch
 
+from .. import _kernels
 from .._utils import broadcast_shapes, check_float, check_same_float, check_shape, eps_for
 from ..errors import ShapeError, TorchskinError
 from .dqs import (
@@ -201,13 +202,21 @@ def vertex_normals(
     check_float("verts", verts)
     count = verts.shape[-2]
     faces = _check_faces(faces, count)
-    cross = face_normals(verts, faces)  # (..., F, 3)
     targets = faces
     slots = count
     if index_map is not None:
         check_shape("index_map", index_map, (count,))
+        if index_map.numel() and int(index_map.min()) < 0:
+            raise ShapeError("`index_map` must hold welded vertex indices >= 0")
         targets = index_map.long()[faces]
         slots = int(index_map.max()) + 1 if index_map.numel() else 0
+    if weighting == "area" and _kernels.inference_available(verts):
+        # one fused pass per pose (7.2k vertices: 1.1 ms of gathers and scatters -> 0.1 ms)
+        flat = verts.reshape(-1, count, 3)
+        total = _kernels.vertex_normals(flat, faces, targets, slots, eps_for(verts.dtype))
+        total = total.reshape(verts.shape[:-2] + (slots, 3))
+        return total if index_map is None else total[..., index_map.long(), :]
+    cross = face_normals(verts, faces)  # (..., F, 3)
     total = verts.new_zeros(verts.shape[:-2] + (slots, 3))
     if weighting == "area":
         for c in range(3):

@@ -109,7 +109,7 @@ class FusedField:
         rings,  # noqa: ANN001 - RestNeighbourhood or None
         normals: torch.Tensor | None,
         max_step: torch.Tensor | float | None,
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, int]:
         """The projection's iteration loop; see :func:`torchskin._kernels.implicit_project`."""
         dtype = vertices.dtype
         if max_step is not None and not isinstance(max_step, torch.Tensor):

@@ -42,6 +42,7 @@ import torch
 from .. import _kernels
 from .._utils import broadcast_shapes, check_shape
 from ..errors import ShapeError
+from ..functional.normals import vertex_normals  # re-exported: the mesh helpers use it
 
 __all__ = [
     "RestNeighbourhood",
@@ -114,22 +115,6 @@ def weld_vertices(
     index_map = torch.from_numpy(rank[inverse.reshape(-1)].astype(np.int64)).to(vertices.device)
     keep = torch.from_numpy(first[order].astype(np.int64)).to(vertices.device)
     return vertices[keep], index_map[faces.long()], index_map
-
-
-def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """Unit area-weighted vertex normals ``(..., V, 3)`` of ``vertices (..., V, 3)`` (0 if null)."""
-    faces = faces.long()
-    corners = vertices[..., faces, :]  # (..., F, 3, 3)
-    cross = torch.linalg.cross(
-        corners[..., 1, :] - corners[..., 0, :], corners[..., 2, :] - corners[..., 0, :]
-    )
-    normals = torch.zeros_like(vertices)
-    for corner in range(3):  # three scatters, not a loop over vertices
-        index = faces[:, corner].expand(*vertices.shape[:-2], -1).unsqueeze(-1).expand_as(cross)
-        normals = normals.scatter_add(-2, index, cross)
-    length = normals.norm(dim=-1, keepdim=True)
-    tiny = torch.finfo(vertices.dtype).tiny
-    return torch.where(length > tiny, normals / length.clamp_min(tiny), torch.zeros_like(normals))
 
 
 def _edge_face_counts(faces: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:

@@ -188,11 +188,6 @@ def _evaluate_active(
     return values, gradients, active
 
 
-def _full_field(field: FieldFunction, vertices: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    f, g = field(vertices)
-    return f.to(vertices.dtype), g.to(vertices.dtype)
-
-
 def _loop(
     field: FieldFunction,
     v: torch.Tensor,
@@ -201,9 +196,11 @@ def _loop(
     rings_t: RestNeighbourhood | None,
     normals: torch.Tensor | None,
     max_step: torch.Tensor | float | None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, int]:
     """The iteration loop of :func:`project_to_iso` (PyTorch): ``(v, status, initial residual,
-    iterations run)``; ``v`` the finite start, ``iso (B, V)``, ``max_step`` expanded."""
+    last values, iterations run)``; ``v`` the finite start, ``iso (B, V)``, ``max_step``
+    expanded. ``last values (B, V)``: the field value at each vertex's last evaluation, NaN where
+    a rollback moved the vertex since (so the final residual needs only the moved vertices)."""
     dtype, device = v.dtype, v.device
     tiny = torch.finfo(dtype).tiny
     status = torch.full(v.shape[:2], MAX_ITERATIONS, dtype=torch.int8, device=device)
@@ -212,9 +209,11 @@ def _loop(
     previous_v = v
     cos_contact = math.cos(math.radians(opts["contact_angle"]))
     initial_residual = None
+    last = torch.full(v.shape[:2], math.nan, dtype=dtype, device=device)
     done = 0
     for iteration in range(opts["iterations"] + 1):
         f, g, _ = _evaluate_active(field, v, active)
+        last = torch.where(active, f, last)
         residual = iso - f
         absolute = residual.abs()
         gradient_sq = (g * g).sum(-1)
@@ -243,6 +242,7 @@ def _loop(
         if rollback is True:
             # A contact is detected after the step that crossed the crease: undo that step.
             v = torch.where(contact.unsqueeze(-1), previous_v, v)
+            last = torch.where(contact, math.nan, last)
         elif rollback == "auto" and normals is not None:
             # Undo the crossing step only when it left the side whose gradient agrees with
             # the vertex's own (base) normal: the gradient points inward, so -g ~ n there.
@@ -250,6 +250,7 @@ def _loop(
             after = -(direction * normals).sum(-1)
             undo = contact & (after < before)
             v = torch.where(undo.unsqueeze(-1), previous_v, v)
+            last = torch.where(undo, math.nan, last)
         active = active & ~(converged | contact | outside | diverged)
         if iteration == opts["iterations"] or not bool(active.any()):
             break
@@ -273,7 +274,7 @@ def _loop(
         previous_v = v
         v = torch.where(active.unsqueeze(-1), moved, v)
         previous_direction = torch.where(active.unsqueeze(-1), direction, previous_direction)
-    return v, status, initial_residual, done
+    return v, status, initial_residual, last, done
 
 
 def project_to_iso(
@@ -343,11 +344,12 @@ def project_to_iso(
         v = torch.where(torch.isfinite(vertices), vertices, fallback).clone()
         loop = getattr(field, "loop", None)  # a fused loop (torchskin.implicit.fused)
         if loop is not None:
-            v, status, initial_residual, done = loop(v, iso, opts, rings_t, normals, max_step)
+            v, status, initial_residual, last, done = loop(v, iso, opts, rings_t, normals, max_step)
         else:
-            v, status, initial_residual, done = _loop(
+            v, status, initial_residual, last, done = _loop(
                 field, v, iso, opts, rings_t, normals, max_step
             )
+        evaluated = v
         flagged = status >= OUTSIDE
         v = torch.where(flagged.unsqueeze(-1), fallback, v)
         band = torch.zeros(vertices.shape[:2], dtype=dtype, device=device)
@@ -357,7 +359,11 @@ def project_to_iso(
                 v, contact_indicator, rings_t, opts["diffusion"], opts["smoothing"], flagged
             )
             v = torch.where(torch.isfinite(smoothed), smoothed, v)
-        f_final, _ = _full_field(field, v)
+        # The final residual: the loop's last values where the vertex has not moved since (most
+        # of them); the field again only at the rolled-back, fallback and smoothed vertices.
+        stale = torch.isnan(last) | flagged | (v != evaluated).any(-1)
+        f_stale, _, _ = _evaluate_active(field, v, stale)
+        f_final = torch.where(stale, f_stale, last)
         final_residual = torch.where(
             torch.isfinite(f_final), (iso - f_final).abs(), torch.full_like(f_final, math.inf)
         )

@@ -24,6 +24,7 @@ import torch
 
 from ..errors import GLTFError, ShapeError, SkeletonError, WeightsError
 from ..functional.kinematics import topological_order
+from ..functional.normals import vertex_normals
 from .gltf import decompose_matrix_numpy, trs_matrix_numpy
 
 __all__ = [
@@ -391,14 +392,10 @@ def _animation(
 
 # ---------------------------------------------------------------------- posed animations
 def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Unit area-weighted vertex normals ``(..., V, 3)`` (zero where a vertex has no face)."""
-    tri = vertices[..., faces, :]  # (..., F, 3, 3)
-    normals = np.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :])
-    accum = np.zeros_like(vertices)
-    for corner in range(3):
-        np.add.at(accum, (..., faces[:, corner], slice(None)), normals)
-    length = np.linalg.norm(accum, axis=-1, keepdims=True)
-    return np.divide(accum, length, out=np.zeros_like(accum), where=length > 0)
+    """Unit area-weighted vertex normals ``(..., V, 3)`` of arrays (zero where a vertex has no
+    face): :func:`torchskin.functional.normals.vertex_normals`."""
+    points = torch.from_numpy(np.ascontiguousarray(vertices))
+    return vertex_normals(points, torch.from_numpy(np.asarray(faces, dtype=np.int64))).numpy()
 
 
 def _frames(vertices: Any, faces: Any, times: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
