@@ -176,7 +176,7 @@ def _declare(library: ctypes.CDLL) -> None:
         )
         getattr(library, f"implicit_project_{suffix}").restype = cint
         getattr(library, f"smooth_contacts_{suffix}").argtypes = (
-            [i64] * 3 + [ptr] * 6 + [i64] * 2 + [ptr] + [cint]
+            [i64] * 2 + [ptr] * 6 + [i64] * 2 + [ptr] + [cint]
         )
         getattr(library, f"smooth_contacts_{suffix}").restype = cint
         getattr(library, f"vertex_normals_{suffix}").argtypes = (
@@ -752,27 +752,24 @@ def smooth_contacts(
     batch, count = vertices.shape[:2]
     v = vertices.contiguous().clone()
     contact = contact.to(dtype).expand(batch, count).contiguous()
-    neighbours = rings.neighbours.long().contiguous()
-    valence = rings.valence.long().contiguous()
-    relaxable = rings.relaxable.to(torch.uint8).contiguous()
+    offsets, neighbours, _, relaxable = _ring_rows(rings, dtype)
     if frozen is not None:
         frozen = frozen.expand(batch, count).to(torch.uint8).contiguous()
     band = torch.empty((batch, count), dtype=dtype)
-    keep = (contact, neighbours, valence, relaxable, frozen)
+    keep = (contact, frozen)
     code = getattr(_library(), f"smooth_contacts_{_suffix(dtype)}")(
         batch,
         count,
-        neighbours.shape[1],
         v.data_ptr(),
         contact.data_ptr(),
+        offsets.data_ptr(),
         neighbours.data_ptr(),
-        valence.data_ptr(),
         relaxable.data_ptr(),
         _pointer(frozen),
         diffusion,
         passes,
         band.data_ptr(),
-        _threads(count * neighbours.shape[1] * 4),
+        _threads(neighbours.shape[0] * 4),
     )
     del keep
     if code != 0:

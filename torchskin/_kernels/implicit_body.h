@@ -431,10 +431,11 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
 /* mesh_ops.py, smooth_contacts: the contact indicator (B, V) diffused `diffusion` times over the
  * rings (b_i <- (b_i + sum_ring b_j) / (1 + valence_i)), then `passes` moves of each relaxable,
  * unfrozen vertex towards its ring centroid by its band value, in place on v (B, V, 3); the
- * band is written to band (B, V). Rings: neighbours (V, M) with the valence (V,) real entries
- * first. frozen (B, V) uint8 or NULL. Returns 0, or -1 when out of memory. */
-int SFX(smooth_contacts)(int64_t B, int64_t V, int64_t M, REAL *v, const REAL *contact,
-                         const int64_t *neighbours, const int64_t *valence,
+ * band is written to band (B, V). Rings as compressed rows (implicit_project's: the padded rows
+ * of the 30k tube, caps of valence 76, cost 1.5 ms a frame). frozen (B, V) uint8 or NULL.
+ * Returns 0, or -1 when out of memory. */
+int SFX(smooth_contacts)(int64_t B, int64_t V, REAL *v, const REAL *contact,
+                         const int64_t *offsets, const int64_t *neighbours,
                          const uint8_t *relaxable, const uint8_t *frozen, int64_t diffusion,
                          int64_t passes, REAL *band, int threads)
 {
@@ -449,19 +450,21 @@ int SFX(smooth_contacts)(int64_t B, int64_t V, int64_t M, REAL *v, const REAL *c
 #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
             for (int64_t i = 0; i < V; ++i) {
                 REAL total = 0;
-                for (int64_t m = 0; m < valence[i]; ++m) total += bb[neighbours[i * M + m]];
-                other[i] = (bb[i] + total) / (1 + (REAL)valence[i]);
+                for (int64_t e = offsets[i]; e < offsets[i + 1]; ++e) total += bb[neighbours[e]];
+                other[i] = (bb[i] + total) / (1 + (REAL)(offsets[i + 1] - offsets[i]));
             }
             memcpy(bb, other, sizeof(REAL) * (size_t)V);
         }
         for (int64_t pass = 0; pass < passes; ++pass) {
 #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
             for (int64_t i = 0; i < V; ++i) {
+                const int64_t valence = offsets[i + 1] - offsets[i];
                 REAL amount = (relaxable[i] && !(fb && fb[i])) ? bb[i] : 0;
                 for (int c = 0; c < 3; ++c) {
                     REAL total = 0;
-                    for (int64_t m = 0; m < valence[i]; ++m) total += vb[3 * neighbours[i * M + m] + c];
-                    REAL average = valence[i] > 0 ? total / (REAL)valence[i] : vb[3 * i + c];
+                    for (int64_t e = offsets[i]; e < offsets[i + 1]; ++e)
+                        total += vb[3 * neighbours[e] + c];
+                    REAL average = valence > 0 ? total / (REAL)valence : vb[3 * i + c];
                     moved[3 * i + c] = vb[3 * i + c] + amount * (average - vb[3 * i + c]);
                 }
             }
