@@ -186,10 +186,16 @@ def lbs_and_dqs(args: argparse.Namespace, sections: set[str]) -> list[dict]:
     return rows
 
 
+# DQS through the PyTorch path with gradients costs about 0.5 s at SMPL x 128 (and minutes at
+# 100k x 128): it is timed up to this many vertex-poses.
+_DQS_TORCH_BACKWARD_MAX = 6890 * 128
+
+
 def _backward_variants(rig: dict) -> dict:
     """The functional's forward, and forward + backward for the weights and transforms, fused
-    and PyTorch (the layer's forward, which skips the per-call input checks, for reference)."""
-    from torchskin.functional import linear_blend_skinning
+    and PyTorch (the layer's forward, which skips the per-call input checks, for reference);
+    the same for DQS."""
+    from torchskin.functional import dual_quaternion_skinning, linear_blend_skinning
 
     verts, idx = rig["verts"], rig["indices"]
     weights = rig["weights"].clone().requires_grad_()
@@ -204,13 +210,26 @@ def _backward_variants(rig: dict) -> dict:
     def forward():  # noqa: ANN202 - the same call without gradients
         return linear_blend_skinning(verts, weights.detach(), T.detach(), idx)
 
-    return {
+    def dqs_step():  # noqa: ANN202
+        out = dual_quaternion_skinning(verts, weights, T, idx)
+        return torch.autograd.grad(out, (weights, T), upstream)
+
+    def dqs_forward():  # noqa: ANN202
+        return dual_quaternion_skinning(verts, weights.detach(), T.detach(), idx)
+
+    fns = {
         "forward": forward,
         "forward_backward": step,
         "forward_backward_torch": _torch_path(step),
         "forward_torch": _torch_path(forward),
         "layer_forward": lambda: layer(T.detach()),
+        "dqs_forward": dqs_forward,
+        "dqs_forward_backward": dqs_step,
     }
+    if verts.shape[0] * T.shape[0] <= _DQS_TORCH_BACKWARD_MAX:
+        fns["dqs_forward_backward_torch"] = _torch_path(dqs_step)
+        fns["dqs_forward_torch"] = _torch_path(dqs_forward)
+    return fns
 
 
 def backward(args: argparse.Namespace) -> list[dict]:
@@ -227,12 +246,26 @@ def backward(args: argparse.Namespace) -> list[dict]:
             row["backward_over_forward_torch"] = (
                 medians["forward_backward_torch"] - medians["forward_torch"]
             ) / medians["forward_torch"]
+            row["dqs_backward_over_forward"] = (
+                medians["dqs_forward_backward"] - medians["dqs_forward"]
+            ) / medians["dqs_forward"]
+            text = ""
+            if "dqs_forward_backward_torch" in medians:
+                row["dqs_backward_over_forward_torch"] = (
+                    medians["dqs_forward_backward_torch"] - medians["dqs_forward_torch"]
+                ) / medians["dqs_forward_torch"]
+                text = (
+                    f", {row['dqs_backward_over_forward_torch']:.2f} (PyTorch path); fwd+bwd "
+                    f"{medians['dqs_forward_backward'] * 1e3:.2f} ms vs "
+                    f"{medians['dqs_forward_backward_torch'] * 1e3:.2f} ms"
+                )
             rows.append(row)
             print(
                 f"backward {size} B={poses}: backward/forward {row['backward_over_forward']:.2f} "
                 f"(fused), {row['backward_over_forward_torch']:.2f} (PyTorch path); "
                 f"fwd+bwd {medians['forward_backward'] * 1e3:.2f} ms vs "
-                f"{medians['forward_backward_torch'] * 1e3:.2f} ms"
+                f"{medians['forward_backward_torch'] * 1e3:.2f} ms\n"
+                f"  DQS: backward/forward {row['dqs_backward_over_forward']:.2f} (fused){text}"
             )
     return rows
 

@@ -169,15 +169,93 @@ def test_dqs_kernel_zero_weight_rows_stay_at_rest(generator) -> None:
     assert_close(posed[:, 5], verts[5].expand(3, 3))
 
 
-def test_dqs_with_gradients_takes_the_torch_path(generator) -> None:
+def _odd_transforms(poses: int, joints: int, dtype: torch.dtype, generator) -> torch.Tensor:
+    """Rigid bones, a stretched one, a sheared one and a mirrored one."""
+    transforms = random_rigid(poses, joints, dtype=dtype, generator=generator)
+    stretch = torch.rand(poses, 3, dtype=dtype, generator=generator) + 0.5
+    transforms[:, 1, :3, :3] = transforms[:, 1, :3, :3] @ torch.diag_embed(stretch)
+    transforms[:, 2, 0, 1] += 0.4
+    transforms[:, 3, :3, 0] *= -1.0
+    return transforms
+
+
+def _graph_nodes(tensor: torch.Tensor, depth: int = 3) -> set[str]:
+    """The names of the autograd nodes within ``depth`` steps of ``tensor``."""
+    names, frontier = set(), [tensor.grad_fn]
+    for _ in range(depth):
+        frontier = [node for node in frontier if node is not None]
+        names |= {node.name() for node in frontier}
+        frontier = [nxt for node in frontier for nxt, _ in node.next_functions]
+    return names
+
+
+def _dqs_grads(verts, weights, indices, transforms, upstream, pivot, kernels):  # noqa: ANN001, ANN202
+    inputs = [x.clone().requires_grad_() for x in (verts, weights, transforms)]
+    with _kernels.use_kernels(kernels):
+        out = dual_quaternion_skinning(inputs[0], inputs[1], inputs[2], indices, pivot=pivot)
+        grads = torch.autograd.grad(out, inputs, upstream)
+    return out, grads
+
+
+@pytest.mark.parametrize("pivot", ["max_weight", "first", "running"])
+@pytest.mark.parametrize(
+    ("poses", "influences", "rigid"),
+    [(1, 4, False), (3, 4, False), (16, 4, False), (21, 4, False), (17, 10, False),
+     (16, 4, True), (21, 4, True)],
+)  # fmt: skip
+def test_dqs_kernel_gradients_match_torch_path(
+    pivot: str, poses: int, influences: int, rigid: bool, dtype, generator
+) -> None:
+    """The fused blend's backward and the bone terms' analytic backward against autograd of the
+    PyTorch path (which runs back through 12 unrolled Newton steps of the polar rotation). Ten
+    influences take the kernel's path that recomputes the signs instead of storing them; rigid
+    bones the one that blends only the translation columns forward."""
+    joints = 12
+    verts, weights, indices = _rig(83, joints, influences, dtype, generator)  # some zero weights
+    if rigid:
+        transforms = random_rigid(poses, joints, dtype=dtype, generator=generator)
+        assert _kernels.dqs_bone_terms(transforms)[2]
+    else:
+        transforms = _odd_transforms(poses, joints, dtype, generator)
+    upstream = torch.randn(poses, 83, 3, dtype=dtype, generator=generator)
+    out, fused = _dqs_grads(verts, weights, indices, transforms, upstream, pivot, True)
+    assert "_FusedDQSBlendBackward" in _graph_nodes(out)
+    reference = _dqs_grads(verts, weights, indices, transforms, upstream, pivot, False)[1]
+    tolerance = {"rtol": 1e-4, "atol": 1e-4} if dtype == torch.float32 else {}
+    for a, b in zip(fused, reference, strict=True):
+        assert_close(a, b, **tolerance)
+    assert bool((fused[1][weights == 0] != 0).any())  # zero weights get their gradient too
+    assert torch.all(fused[2][..., 3, :] == 0)
+
+
+def test_dqs_kernel_gradcheck(generator) -> None:
+    verts, weights, indices = _rig(13, 4, 3, torch.float64, generator)
+    transforms = _odd_transforms(3, 4, torch.float64, generator)
+    inputs = tuple(x.clone().requires_grad_() for x in (verts, weights, transforms))
+    for pivot in ("max_weight", "running"):
+
+        def skin(v, w, t, pivot=pivot):  # noqa: ANN001, ANN202
+            return dual_quaternion_skinning(v, w, t, indices, pivot=pivot)
+
+        assert torch.autograd.gradcheck(skin, inputs)
+
+
+def test_dqs_layer_gradients_take_the_kernels(generator) -> None:
     verts, weights, indices = _rig(25, 3, 2, torch.float64, generator)
+    dense = torch.zeros(25, 3, dtype=torch.float64).scatter_add_(1, indices, weights)
     transforms = random_rigid(2, 3, dtype=torch.float64, generator=generator).requires_grad_()
-    layer = DualQuaternionSkinning(verts, weights, indices)
-    out = layer(transforms)
-    (grad,) = torch.autograd.grad(out.sum(), transforms)
-    assert torch.isfinite(grad).all() and grad.abs().sum() > 0
-    with torch.no_grad():
-        assert_close(layer(transforms), out.detach())
+    for layer in (
+        DualQuaternionSkinning(verts, weights, indices),
+        DualQuaternionSkinning(verts, dense),
+    ):
+        out = layer(transforms)
+        assert "_FusedDQSBlendBackward" in _graph_nodes(out)
+        (grad,) = torch.autograd.grad(out.sum(), transforms)
+        with _kernels.use_kernels(False):
+            (reference,) = torch.autograd.grad(layer(transforms).sum(), transforms)
+        assert_close(grad, reference)
+        with torch.no_grad():
+            assert_close(layer(transforms), out.detach())
 
 
 def test_kernels_switch_off_by_context(generator) -> None:

@@ -41,6 +41,9 @@ __all__ = [
     "kernels_enabled",
     "lbs_forward",
     "dqs_forward",
+    "dqs_blend",
+    "dqs_bone_terms",
+    "dqs_bone_terms_backward",
     "fk_forward",
     "hrbf_table",
     "hrbf_forward",
@@ -142,6 +145,14 @@ def _declare(library: ctypes.CDLL) -> None:
         getattr(library, f"dqs_forward_few_{suffix}").argtypes = (
             [i64] * 4 + [ptr] * 4 + [cint] + [ptr] * 2 + [real] + [ptr] + [cint]
         )
+        getattr(library, f"dqs_backward_{suffix}").argtypes = (
+            [i64] * 5 + [ptr] * 4 + [cint] + [ptr] * 2 + [cint] + [real] + [ptr] * 5 + [cint]
+        )
+        getattr(library, f"dqs_backward_{suffix}").restype = None
+        getattr(library, f"dqs_bone_terms_backward_{suffix}").argtypes = (
+            [i64] * 2 + [ptr] * 5 + [cint]
+        )
+        getattr(library, f"dqs_bone_terms_backward_{suffix}").restype = None
         getattr(library, f"fk_forward_{suffix}").argtypes = [i64] * 2 + [ptr] * 3 + [cint]
         getattr(library, f"hrbf_eval_{suffix}").argtypes = (
             [i64] * 3 + [ptr] * 3 + [real] + [ptr] * 2 + [cint]
@@ -426,31 +437,35 @@ def dqs_forward(
     weights: torch.Tensor,
     indices: torch.Tensor,
     pivots: torch.Tensor | None,
-    transforms: torch.Tensor,
+    transforms: torch.Tensor | None,
     eps: float,
     terms: tuple[torch.Tensor, torch.Tensor] | None = None,
+    rigid: bool = False,
 ) -> torch.Tensor:
-    """Fused DQS with the ``blender`` rule (no autograd; callers use it without gradients).
+    """Fused DQS with the ``blender`` rule (no autograd: see :func:`dqs_blend` for gradients).
 
     Args:
         verts: ``(V, 3)``; weights, indices: ``(V, K)``.
         pivots: ``(V,)`` pivot joint per vertex, or ``None`` for the running pivot.
         transforms: ``(B, J, 4, 4)`` skinning transforms; their bone terms (polar rotation, its
-            quaternion and ``G_j``) are computed by the kernel unless ``terms`` are given.
+            quaternion and ``G_j``) are computed by the kernel unless ``terms`` are given (then
+            ``transforms`` may be None).
         eps: clamp of the squared real-part norm.
         terms: optional ``(real (B, J, 4), dual (B, J, 16))`` of
             :func:`torchskin.functional.dqs._bone_terms` (e.g. with bind frames).
+        rigid: with ``terms``, blend only each ``G_j``'s translation column (every bone a
+            rotation to round-off, as :func:`dqs_bone_terms` reports).
 
     Returns:
         ``(B, V, 3)``.
     """
-    poses, joints = transforms.shape[:2]
+    poses, joints = (transforms if terms is None else terms[0]).shape[:2]
     count, k = weights.shape
     suffix = _suffix(verts.dtype)
     library = _library()
     # Every tensor whose pointer goes to C is held by a name until the call returns: a temporary
     # (x.contiguous().data_ptr()) would be freed before the kernel reads it.
-    transforms = transforms.contiguous()
+    transforms = None if transforms is None else transforms.contiguous()
     few = poses < _FEW_POSES
     width = _pose_width(poses, _DQS_POSE_BLOCK)
     kernel = "dqs_forward_few" if few else "dqs_forward"
@@ -476,10 +491,14 @@ def dqs_forward(
         if offset <= _RIGID_ROUNDING * torch.finfo(verts.dtype).eps:
             dual_t = (dual_t[:, :, 3::4] if few else dual_t[:, :, 3::4, :]).contiguous()
             kernel = "dqs_forward_few_rigid" if few else "dqs_forward_rigid"
-    elif few:
-        real_t, dual_t = terms[0].contiguous(), terms[1].contiguous()
     else:
-        real_t, dual_t = _blocked(terms[0], width), _blocked(terms[1], width)
+        real, dual = terms[0], terms[1][..., 3::4] if rigid else terms[1]
+        if few:
+            real_t, dual_t = real.contiguous(), dual.contiguous()
+        else:
+            real_t, dual_t = _blocked(real, width), _blocked(dual, width)
+        if rigid:
+            kernel = "dqs_forward_few_rigid" if few else "dqs_forward_rigid"
     verts, weights = verts.contiguous(), weights.contiguous()
     indices = indices.long().contiguous()
     running = pivots is None
@@ -500,6 +519,135 @@ def dqs_forward(
         _threads(count * k * poses * 28),
     )
     return out
+
+
+def dqs_bone_terms(transforms: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, bool]:
+    """The ``blender`` rule's bone terms of ``(B, J, 4, 4)`` transforms in C, as
+    :func:`torchskin.functional.dqs._bone_terms` (up to each quaternion's sign, which DQS does
+    not see): ``(real (B, J, 4), dual (B, J, 16), rigid)``, ``rigid`` when every bone is a
+    rotation to round-off (its ``G_j`` is its translation column). No autograd."""
+    poses, joints = transforms.shape[:2]
+    transforms = transforms.contiguous()
+    real = torch.zeros((poses, joints, 4), dtype=transforms.dtype)
+    dual = torch.zeros((poses, joints, 16), dtype=transforms.dtype)
+    offset = getattr(_library(), f"dqs_bone_terms_{_suffix(transforms.dtype)}")(
+        poses,
+        joints,
+        1,
+        transforms.data_ptr(),
+        real.data_ptr(),
+        dual.data_ptr(),
+        1,
+        _threads(poses * joints * 400),
+    )
+    return real, dual, offset <= _RIGID_ROUNDING * torch.finfo(transforms.dtype).eps
+
+
+def dqs_bone_terms_backward(
+    transforms: torch.Tensor,
+    real: torch.Tensor,
+    grad_real: torch.Tensor | None,
+    grad_dual: torch.Tensor | None,
+) -> torch.Tensor:
+    """The gradient ``(B, J, 4, 4)`` of the transforms through :func:`dqs_bone_terms`, from the
+    gradients of its ``real (B, J, 4)`` and ``dual (B, J, 16)`` (None: zero)."""
+    poses, joints = transforms.shape[:2]
+    transforms, real = transforms.contiguous(), real.contiguous()
+    grad_real = None if grad_real is None else grad_real.contiguous()
+    grad_dual = None if grad_dual is None else grad_dual.contiguous()
+    grad = torch.empty_like(transforms)
+    getattr(_library(), f"dqs_bone_terms_backward_{_suffix(transforms.dtype)}")(
+        poses,
+        joints,
+        transforms.data_ptr(),
+        real.data_ptr(),
+        _pointer(grad_real),
+        _pointer(grad_dual),
+        grad.data_ptr(),
+        _threads(poses * joints * 400),
+    )
+    return grad
+
+
+class _FusedDQSBlend(torch.autograd.Function):
+    """DQS (``blender`` rule) from given bone terms; backward for the rest vertices, the weights
+    and the terms (PyTorch differentiates the terms' own formula, :func:`_bone_terms`)."""
+
+    @staticmethod
+    def forward(ctx, verts, weights, real, dual, indices, pivots, eps, rigid):  # noqa: ANN001, ANN205
+        ctx.save_for_backward(verts, weights, real, dual, indices, pivots)
+        ctx.eps, ctx.rigid = eps, rigid
+        return dqs_forward(verts, weights, indices, pivots, None, eps, (real, dual), rigid)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):  # noqa: ANN001, ANN205
+        verts, weights, real, dual, indices, pivots = ctx.saved_tensors
+        need_verts, need_weights, need_real, need_dual = ctx.needs_input_grad[:4]
+        poses, joints = real.shape[:2]
+        count, k = weights.shape
+        width = _pose_width(poses, _DQS_POSE_BLOCK)
+        real_t, dual_t = _blocked(real, width), _blocked(dual, width)
+        running = pivots is None
+        pivot_rows = indices[:, 0].contiguous() if running else pivots
+        grad = grad.contiguous()
+        threads = _threads(count * k * poses * 80)
+        need_terms = need_real or need_dual
+        grad_terms = None
+        if need_terms:
+            grad_terms = torch.empty(real_t.shape[:2] + (20, width), dtype=verts.dtype)
+        grad_verts = torch.empty_like(verts) if need_verts else None
+        grad_weights = torch.empty_like(weights) if need_weights else None
+        size = threads * (grad_terms.numel() if need_terms else 0)
+        scratch = torch.empty(max(size, 1), dtype=verts.dtype)
+        getattr(_library(), f"dqs_backward_{_suffix(verts.dtype)}")(
+            count,
+            k,
+            joints,
+            poses,
+            width,
+            verts.data_ptr(),
+            weights.data_ptr(),
+            indices.data_ptr(),
+            pivot_rows.data_ptr(),
+            int(running),
+            real_t.data_ptr(),
+            dual_t.data_ptr(),
+            int(ctx.rigid),
+            ctx.eps,
+            grad.data_ptr(),
+            _pointer(grad_terms),
+            _pointer(grad_weights),
+            _pointer(grad_verts),
+            scratch.data_ptr(),
+            threads,
+        )
+        grad_real = grad_dual = None
+        if need_terms:
+            grad_real = _unblocked(grad_terms[:, :, :4], poses) if need_real else None
+            grad_dual = _unblocked(grad_terms[:, :, 4:], poses) if need_dual else None
+        return grad_verts, grad_weights, grad_real, grad_dual, None, None, None, None
+
+
+def dqs_blend(
+    verts: torch.Tensor,
+    weights: torch.Tensor,
+    indices: torch.Tensor,
+    pivots: torch.Tensor | None,
+    real: torch.Tensor,
+    dual: torch.Tensor,
+    eps: float,
+    rigid: bool = False,
+) -> torch.Tensor:
+    """Fused DQS (``blender`` rule) from the bone terms of
+    :func:`torchskin.functional.dqs._bone_terms`, ``real (B, J, 4)`` and ``dual (B, J, 16)``:
+    ``(B, V, 3)``, differentiable (single order) in ``verts (V, 3)``, ``weights (V, K)`` and the
+    terms. ``pivots`` as :func:`dqs_forward`; the signs get no gradient, as in PyTorch.
+    ``rigid``: the forward blends only the translation columns of the ``G_j`` (as inference
+    does for rotations to round-off); the backward differentiates all 16 entries."""
+    inputs = (verts.contiguous(), weights.contiguous(), real.contiguous(), dual.contiguous())
+    pivots = None if pivots is None else pivots.long().contiguous()
+    return _FusedDQSBlend.apply(*inputs, indices.long().contiguous(), pivots, eps, rigid)
 
 
 class _FusedFK(torch.autograd.Function):

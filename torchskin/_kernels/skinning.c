@@ -240,6 +240,34 @@ LBS_FORWARD_FEW(lbs_forward_few_f64, double, LBS_FEW_VERTEX(double))
                          grad_rest[3 * v + 2] += rz; }                                            \
     }
 
+/* out (size) = the sum of the threads' scratch copies (threads, size). */
+#define SUM_THREAD_SCRATCH(out, scratch, size, threads)                                           \
+    do {                                                                                          \
+        memcpy(out, scratch, sizeof(*(out)) * (size));                                            \
+        for (int th = 1; th < (threads); ++th)                                                    \
+            for (int64_t i = 0; i < (size); ++i) (out)[i] += (scratch)[th * (size) + i];          \
+    } while (0)
+
+/* The start of a backward's vertex block [v0, v1) at the pose block b0 (nb poses): zero its
+ * per-vertex gradients at the first pose block, and read grad_out (B, V, 3) into g[VB][3][PB]
+ * (poses innermost), through register transposes where TILES can. */
+/* The start of a backward's vertex block [v0, v1) at pose block b0 (nb poses): zero the block's
+ * per-vertex gradients at the first pose block and read grad_out (B, V, 3) into g[VB][3][PB]
+ * (poses innermost), through register transposes where TILES can. */
+#define BACKWARD_BLOCK_START(REAL, TILES)                                                         \
+    if (b0 == 0) for (int64_t v = v0; v < v1; ++v) {                                              \
+        if (grad_weights) for (int64_t k = 0; k < K; ++k) grad_weights[v * K + k] = 0;            \
+        if (grad_rest) { grad_rest[3 * v] = 0; grad_rest[3 * v + 1] = 0; grad_rest[3 * v + 2] = 0; }\
+    }                                                                                             \
+    const REAL *gin = grad_out + (b0 * V + v0) * 3;                                               \
+    if (!(v1 - v0 == VB && TILES(gin, 3 * V, &g[0][0][0], PB, nb, 3 * VB)))                       \
+        for (int64_t b = 0; b < nb; ++b) {                                                        \
+            const REAL *go = gin + b * V * 3;                                                     \
+            for (int64_t v = 0; v < v1 - v0; ++v) {                                               \
+                g[v][0][b] = go[3 * v]; g[v][1][b] = go[3 * v + 1]; g[v][2][b] = go[3 * v + 2];   \
+            }                                                                                     \
+        }
+
 #define LBS_BACKWARD(NAME, REAL, TILES)                                                            \
 void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *rest, const REAL *weights,      \
           const int64_t *indices, const REAL *affine, const REAL *grad_out, REAL *grad_affine,     \
@@ -257,20 +285,7 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *re
             _Pragma("omp for schedule(static) nowait")                                            \
             for (int64_t blk = 0; blk < blocks; ++blk) {                                          \
                 int64_t v0 = blk * VB, v1 = v0 + VB < V ? v0 + VB : V;                            \
-                if (b0 == 0) for (int64_t v = v0; v < v1; ++v) {                                  \
-                    if (grad_weights) for (int64_t k = 0; k < K; ++k) grad_weights[v * K + k] = 0;\
-                    if (grad_rest) { grad_rest[3 * v] = 0; grad_rest[3 * v + 1] = 0;              \
-                                     grad_rest[3 * v + 2] = 0; }                                  \
-                }                                                                                 \
-                const REAL *gin = grad_out + (b0 * V + v0) * 3;                                   \
-                if (!(v1 - v0 == VB && TILES(gin, 3 * V, &g[0][0][0], PB, nb, 3 * VB)))            \
-                    for (int64_t b = 0; b < nb; ++b) {                                            \
-                        const REAL *go = gin + b * V * 3;                                         \
-                        for (int64_t v = 0; v < v1 - v0; ++v) {                                   \
-                            g[v][0][b] = go[3 * v]; g[v][1][b] = go[3 * v + 1];                   \
-                            g[v][2][b] = go[3 * v + 2];                                           \
-                        }                                                                         \
-                    }                                                                             \
+                BACKWARD_BLOCK_START(REAL, TILES)                                                 \
                 if (pw == 32 && nb == 32) { LBS_BACKWARD_BLOCK(REAL, 32) }                        \
                 else if (pw == 16 && nb == 16) { LBS_BACKWARD_BLOCK(REAL, 16) }                   \
                 else { LBS_BACKWARD_BLOCK(REAL, nb) }                                             \
@@ -278,9 +293,7 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *re
         }                                                                                         \
     }                                                                                             \
     if (grad_affine) {                                                                            \
-        memcpy(grad_affine, scratch, sizeof(REAL) * size);                                        \
-        for (int th = 1; th < threads; ++th)                                                      \
-            for (int64_t i = 0; i < size; ++i) grad_affine[i] += scratch[th * size + i];          \
+        SUM_THREAD_SCRATCH(grad_affine, scratch, size, threads);                                  \
     }                                                                                             \
 }
 
@@ -328,9 +341,7 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, const REAL *rest, const RE
         }                                                                                         \
     }                                                                                             \
     if (grad_affine) {                                                                            \
-        memcpy(grad_affine, scratch, sizeof(REAL) * size);                                        \
-        for (int th = 1; th < threads; ++th)                                                      \
-            for (int64_t i = 0; i < size; ++i) grad_affine[i] += scratch[th * size + i];          \
+        SUM_THREAD_SCRATCH(grad_affine, scratch, size, threads);                                  \
     }                                                                                             \
 }
 
@@ -706,6 +717,119 @@ double NAME(int64_t B, int64_t J, int64_t pw, const REAL *transforms, REAL *real
 BONE_TERMS(dqs_bone_terms_f32, float)
 BONE_TERMS(dqs_bone_terms_f64, double)
 
+/* The backward of bone_terms_one (torchskin.functional.dqs._BoneTerms, whose docstring derives
+ * it): transform m (4x4 row-major), its quaternion q, the gradients of q (gq, or NULL) and of
+ * G (gg 16, or NULL); writes the gradient of m (16; the bottom row 0). With R = R(q):
+ *   G = P(q) N / 2, N = [A - R | t]:  g_P = g_G N^T / 2, g_N = P^T g_G / 2;
+ *   g_w = unskew(R^T g_R) + vec(conj(q) g_q) / 2,  g_R = -g_N[:, :3];
+ *   g_A = g_N[:, :3] + s R [y]x,  (tr(S) I - S) y = g_w,  S = sym(R^T (s A + shift)). */
+static void bone_terms_backward_one(const double *m, const double *q_in, const double *gq_in,
+                                    const double *gg, double *out)
+{
+    double a[9] = {m[0], m[1], m[2], m[4], m[5], m[6], m[8], m[9], m[10]};
+    double qn = sqrt(q_in[0] * q_in[0] + q_in[1] * q_in[1] + q_in[2] * q_in[2] + q_in[3] * q_in[3]);
+    double w = q_in[0] / qn, x = q_in[1] / qn, y = q_in[2] / qn, z = q_in[3] / qn;
+    double R[9] = {1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                   2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                   2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)};
+    double gq[4] = {0, 0, 0, 0}, gA[9] = {0}, gR[9] = {0}, gt[3] = {0, 0, 0};
+    if (gq_in) for (int i = 0; i < 4; ++i) gq[i] = gq_in[i];
+    if (gg) {
+        double P[12] = {-x, -y, -z, w, z, -y, -z, w, x, y, -x, w};  /* (4, 3) */
+        double N[12];                                                 /* (3, 4) */
+        for (int c = 0; c < 3; ++c) {
+            for (int j = 0; j < 3; ++j) N[4 * c + j] = a[3 * c + j] - R[3 * c + j];
+            N[4 * c + 3] = m[4 * c + 3];
+        }
+        double gP[12];
+        for (int i = 0; i < 4; ++i)
+            for (int c = 0; c < 3; ++c) {
+                double sum = 0;
+                for (int j = 0; j < 4; ++j) sum += gg[4 * i + j] * N[4 * c + j];
+                gP[3 * i + c] = 0.5 * sum;
+            }
+        for (int c = 0; c < 3; ++c)
+            for (int j = 0; j < 4; ++j) {
+                double sum = 0;
+                for (int i = 0; i < 4; ++i) sum += P[3 * i + c] * gg[4 * i + j];
+                sum *= 0.5;
+                if (j < 3) { gA[3 * c + j] = sum; gR[3 * c + j] = -sum; } else gt[c] = sum;
+            }
+        gq[0] += gP[3] + gP[7] + gP[11];
+        gq[1] += -gP[0] + gP[8] - gP[10];
+        gq[2] += -gP[1] - gP[5] + gP[9];
+        gq[3] += -gP[2] + gP[4] - gP[6];
+    }
+    double RtG[9];  /* R^T g_R */
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j)
+            RtG[3 * i + j] = R[i] * gR[j] + R[3 + i] * gR[3 + j] + R[6 + i] * gR[6 + j];
+    double gv0 = gq[1], gv1 = gq[2], gv2 = gq[3], gw = gq[0];
+    double turn[3] = {
+        RtG[7] - RtG[5] + 0.5 * (w * gv0 - gw * x - (y * gv2 - z * gv1)),
+        RtG[2] - RtG[6] + 0.5 * (w * gv1 - gw * y - (z * gv0 - x * gv2)),
+        RtG[3] - RtG[1] + 0.5 * (w * gv2 - gw * z - (x * gv1 - y * gv0)),
+    };
+    /* the reflection sign and the singular shift of bone_terms_one */
+    double det = a[0] * (a[4] * a[8] - a[5] * a[7]) - a[1] * (a[3] * a[8] - a[5] * a[6])
+               + a[2] * (a[3] * a[7] - a[4] * a[6]);
+    double sign = det < 0 ? -1.0 : 1.0, xm[9], size = 0;
+    for (int i = 0; i < 9; ++i) { xm[i] = sign * a[i]; size += a[i] * a[i]; }
+    size = sqrt(size);
+    if (fabs(det) <= 2.220446049250313e-16 * size * size * size) {
+        double d = 1e-3 * size + 1e-30;
+        xm[0] += d; xm[4] += d; xm[8] += d;
+    }
+    double S[9], M[9];
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j)
+            S[3 * i + j] = R[i] * xm[j] + R[3 + i] * xm[3 + j] + R[6 + i] * xm[6 + j];
+    double trace = S[0] + S[4] + S[8];
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j)
+            M[3 * i + j] = (i == j ? trace : 0) - 0.5 * (S[3 * i + j] + S[3 * j + i]);
+    /* y = M^-1 turn by cofactors (M is symmetric positive definite for S's) */
+    double c0 = M[4] * M[8] - M[5] * M[7], c1 = M[5] * M[6] - M[3] * M[8];
+    double c2 = M[3] * M[7] - M[4] * M[6];
+    double dm = M[0] * c0 + M[1] * c1 + M[2] * c2;
+    double inv[9] = {c0, M[2] * M[7] - M[1] * M[8], M[1] * M[5] - M[2] * M[4],
+                     c1, M[0] * M[8] - M[2] * M[6], M[2] * M[3] - M[0] * M[5],
+                     c2, M[1] * M[6] - M[0] * M[7], M[0] * M[4] - M[1] * M[3]};
+    double yv[3];
+    for (int i = 0; i < 3; ++i)
+        yv[i] = (inv[3 * i] * turn[0] + inv[3 * i + 1] * turn[1] + inv[3 * i + 2] * turn[2]) / dm;
+    double Y[9] = {0, -yv[2], yv[1], yv[2], 0, -yv[0], -yv[1], yv[0], 0};
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j)
+            gA[3 * i + j] += sign * (R[3 * i] * Y[j] + R[3 * i + 1] * Y[3 + j] + R[3 * i + 2] * Y[6 + j]);
+    for (int i = 0; i < 3; ++i) {
+        for (int j = 0; j < 3; ++j) out[4 * i + j] = gA[3 * i + j];
+        out[4 * i + 3] = gt[i];
+    }
+    for (int j = 0; j < 4; ++j) out[12 + j] = 0;
+}
+
+/* transforms (B, J, 4, 4), real (B, J, 4) from dqs_bone_terms, grad_real (B, J, 4) and grad_dual
+ * (B, J, 16) or NULL; writes grad (B, J, 4, 4). */
+#define BONE_TERMS_BACKWARD(NAME, REAL)                                                           \
+void NAME(int64_t B, int64_t J, const REAL *transforms, const REAL *real, const REAL *grad_real, \
+          const REAL *grad_dual, REAL *grad, int threads)                                         \
+{                                                                                                 \
+    _Pragma("omp parallel for schedule(static) num_threads(threads) if(threads > 1)")            \
+    for (int64_t bj = 0; bj < B * J; ++bj) {                                                      \
+        double m[16], q[4], gq[4], gg[16], out[16];                                               \
+        for (int i = 0; i < 16; ++i) m[i] = transforms[bj * 16 + i];                              \
+        for (int i = 0; i < 4; ++i) q[i] = real[bj * 4 + i];                                      \
+        if (grad_real) for (int i = 0; i < 4; ++i) gq[i] = grad_real[bj * 4 + i];                 \
+        if (grad_dual) for (int i = 0; i < 16; ++i) gg[i] = grad_dual[bj * 16 + i];               \
+        bone_terms_backward_one(m, q, grad_real ? gq : NULL, grad_dual ? gg : NULL, out);         \
+        for (int i = 0; i < 16; ++i) grad[bj * 16 + i] = (REAL)out[i];                            \
+    }                                                                                             \
+}
+
+BONE_TERMS_BACKWARD(dqs_bone_terms_backward_f32, float)
+BONE_TERMS_BACKWARD(dqs_bone_terms_backward_f64, double)
+
 /* Forward kinematics: world_j = world_parent(j) local_j (world_j = local_j for roots), joints in
  * topological order (parents[j] < j), full 4x4 products; local, world (B, J, 4, 4). */
 #define FK_FORWARD(NAME, REAL)                                                                    \
@@ -749,3 +873,198 @@ void advise_huge_pages(void *pointer, int64_t bytes)
     (void)pointer; (void)bytes;
 #endif
 }
+
+/* Backward of DQS with the blender rule (torchskin.functional.dqs: _blend_sparse / _blend_gather
+ * and _positions), for given bone terms: real (blocks, J, 4, pw) and dual G_j (blocks, J, 16,
+ * pw), pose-minor as DQS_FORWARD reads them, grad_out (B, V, 3). Writes the gradients of the
+ * terms summed over the vertices, grad_terms (blocks, J, 20, pw) (4 real then 16 dual rows; per
+ * thread in scratch (threads, blocks, J, 20, pw) first), grad_weights (V, K) and grad_rest
+ * (V, 3); a NULL output is skipped. rigid: the forward blended only the translation columns of
+ * the G_j (rotations to round-off), so the first pass does too. The signs are the forward's (constant: no gradient), and a
+ * zero weight gets the gradient of its signed term, as in PyTorch.
+ * Per (vertex, pose), with p the rest point, q = (a0, d) and (ae, e) the blended parts:
+ *   u = d x p + a0 p + e,  o = d x u + a0 e - ae d,  out = p + s o,  s = 2 / max(|q|^2, eps);
+ * backward with go = s g:  g_u = go x d;  g_d = u x go - ae go + p x g_u;  g_a0 = go.e + g_u.p;
+ *   g_ae = -go.d;  g_e = a0 go + g_u;  |q|^2 > eps adds -(g.o) s^2 q to g_q;
+ *   g_p = g + g_u x d + a0 g_u + sum_k s_k w_k G_k[:, :3]^T g_E. */
+/* Row c of G_j applied to [x, y, z, 1]; column c of its 3x3 part against the dual gradient;
+ * the dual gradient e times [x, y, z, 1] added to the term gradients' row c (lane b). */
+#define DQS_ROW(G, c, b)                                                                          \
+    (G[(4 * (c)) * pw + b] * x + G[(4 * (c) + 1) * pw + b] * y + G[(4 * (c) + 2) * pw + b] * z    \
+     + G[(4 * (c) + 3) * pw + b])
+#define DQS_COLUMN(G, c, b)                                                                       \
+    (G[(c) * pw + b] * gq[4][b] + G[(4 + (c)) * pw + b] * gq[5][b]                               \
+     + G[(8 + (c)) * pw + b] * gq[6][b] + G[(12 + (c)) * pw + b] * gq[7][b])
+#define DQS_OUTER(REAL, m, c, e, b)                                                               \
+    do {                                                                                          \
+        REAL e_ = (e);                                                                            \
+        m[(4 + 4 * (c)) * pw + b] += e_ * x; m[(5 + 4 * (c)) * pw + b] += e_ * y;                 \
+        m[(6 + 4 * (c)) * pw + b] += e_ * z; m[(7 + 4 * (c)) * pw + b] += e_;                     \
+    } while (0)
+/* STORED (K <= DQS_STORED_K): the first pass keeps each influence's sign and G_j [p; 1] per
+ * pose for the second (16 fewer multiply-adds per influence and pose); else it recomputes them. */
+#define DQS_STORED_K 8
+#define DQS_BACKWARD_BLOCK(REAL, W, STORED, RIGID)                                                \
+    for (int64_t v = v0; v < v1; ++v) {                                                           \
+        const REAL *g0 = g[v - v0][0], *g1 = g[v - v0][1], *g2 = g[v - v0][2];                    \
+        REAL x = rest[3 * v], y = rest[3 * v + 1], z = rest[3 * v + 2];                           \
+        REAL q[8][PB], gq[8][PB], run[4][PB], sk[PB];                                             \
+        REAL sg[STORED ? DQS_STORED_K : 1][PB], gx[STORED ? DQS_STORED_K : 1][4][PB];             \
+        for (int c = 0; c < 8; ++c) for (int64_t b = 0; b < (W); ++b) q[c][b] = 0;                \
+        const REAL *p = rtable + pivots[v] * 4 * pw; /* read only without the running pivot */    \
+        for (int64_t k = 0; k < K; ++k) { /* the forward's blend */                               \
+            REAL w = weights[v * K + k];                                                          \
+            if (w == 0 && !STORED) continue; /* (stored: a zero weight's sign is needed) */       \
+            int64_t j = indices[v * K + k];                                                       \
+            const REAL *r = rtable + j * 4 * pw, *G = dtable + j * 16 * pw;                       \
+            _Pragma("omp simd")                                                                   \
+            for (int64_t b = 0; b < (W); ++b) {                                                   \
+                REAL d = running                                                                  \
+                    ? q[0][b] * r[b] + q[1][b] * r[pw + b] + q[2][b] * r[2 * pw + b]                \
+                      + q[3][b] * r[3 * pw + b]                                                    \
+                    : p[b] * r[b] + p[pw + b] * r[pw + b] + p[2 * pw + b] * r[2 * pw + b]         \
+                      + p[3 * pw + b] * r[3 * pw + b];                                            \
+                REAL s = d < 0 ? -w : w;                                                          \
+                /* RIGID: every G_j is its translation column to round-off (the forward's rule) */ \
+                REAL e0 = RIGID ? G[3 * pw + b] : DQS_ROW(G, 0, b);                               \
+                REAL e1 = RIGID ? G[7 * pw + b] : DQS_ROW(G, 1, b);                               \
+                REAL e2 = RIGID ? G[11 * pw + b] : DQS_ROW(G, 2, b);                              \
+                REAL e3 = RIGID ? G[15 * pw + b] : DQS_ROW(G, 3, b);                              \
+                q[0][b] += s * r[b]; q[1][b] += s * r[pw + b];                                     \
+                q[2][b] += s * r[2 * pw + b]; q[3][b] += s * r[3 * pw + b];                         \
+                q[4][b] += s * e0; q[5][b] += s * e1; q[6][b] += s * e2; q[7][b] += s * e3;       \
+                if (STORED) {                                                                     \
+                    sg[STORED ? k : 0][b] = d < 0 ? -1 : 1;                                       \
+                    gx[STORED ? k : 0][0][b] = e0; gx[STORED ? k : 0][1][b] = e1;                 \
+                    gx[STORED ? k : 0][2][b] = e2; gx[STORED ? k : 0][3][b] = e3;                 \
+                }                                                                                 \
+            }                                                                                     \
+        }                                                                                         \
+        REAL pl[3][PB]; /* the rest point's gradient per pose, summed at the end */              \
+        _Pragma("omp simd")                                                                       \
+        for (int64_t b = 0; b < (W); ++b) { /* the closed form, backwards */                      \
+            REAL a0 = q[0][b], dx = q[1][b], dy = q[2][b], dz = q[3][b];                          \
+            REAL ae = q[4][b], ex = q[5][b], ey = q[6][b], ez = q[7][b];                          \
+            REAL n2 = a0 * a0 + dx * dx + dy * dy + dz * dz;                                      \
+            REAL s = 2 / (n2 > eps ? n2 : eps);                                                   \
+            REAL ux = dy * z - dz * y + a0 * x + ex;                                              \
+            REAL uy = dz * x - dx * z + a0 * y + ey;                                              \
+            REAL uz = dx * y - dy * x + a0 * z + ez;                                              \
+            REAL ox = dy * uz - dz * uy + a0 * ex - ae * dx;                                      \
+            REAL oy = dz * ux - dx * uz + a0 * ey - ae * dy;                                      \
+            REAL oz = dx * uy - dy * ux + a0 * ez - ae * dz;                                      \
+            REAL hx = g0[b], hy = g1[b], hz = g2[b];                                              \
+            REAL c = n2 > eps ? -(hx * ox + hy * oy + hz * oz) * s * s : 0;                       \
+            REAL gx = s * hx, gy = s * hy, gz = s * hz;                                           \
+            REAL vx = gy * dz - gz * dy, vy = gz * dx - gx * dz, vz = gx * dy - gy * dx;          \
+            gq[0][b] = gx * ex + gy * ey + gz * ez + vx * x + vy * y + vz * z + c * a0;           \
+            gq[1][b] = uy * gz - uz * gy - ae * gx + y * vz - z * vy + c * dx;                    \
+            gq[2][b] = uz * gx - ux * gz - ae * gy + z * vx - x * vz + c * dy;                    \
+            gq[3][b] = ux * gy - uy * gx - ae * gz + x * vy - y * vx + c * dz;                    \
+            gq[4][b] = -(gx * dx + gy * dy + gz * dz);                                            \
+            gq[5][b] = a0 * gx + vx; gq[6][b] = a0 * gy + vy; gq[7][b] = a0 * gz + vz;            \
+            pl[0][b] = hx + vy * dz - vz * dy + a0 * vx;                                          \
+            pl[1][b] = hy + vz * dx - vx * dz + a0 * vy;                                          \
+            pl[2][b] = hz + vx * dy - vy * dx + a0 * vz;                                          \
+        }                                                                                         \
+        if (running && !STORED)                                                                   \
+            for (int c = 0; c < 4; ++c) for (int64_t b = 0; b < (W); ++b) run[c][b] = 0;          \
+        for (int64_t k = 0; k < K; ++k) { /* the blend, backwards */                              \
+            REAL w = weights[v * K + k], gw = 0;                                                  \
+            int64_t j = indices[v * K + k];                                                       \
+            const REAL *r = rtable + j * 4 * pw, *G = dtable + j * 16 * pw;                       \
+            if (STORED) {                                                                         \
+                const int64_t kk = STORED ? k : 0;                                                \
+                _Pragma("omp simd reduction(+:gw)")                                               \
+                for (int64_t b = 0; b < (W); ++b) {                                               \
+                    REAL term = r[b] * gq[0][b] + r[pw + b] * gq[1][b] + r[2 * pw + b] * gq[2][b] \
+                                + r[3 * pw + b] * gq[3][b] + gq[4][b] * gx[kk][0][b]              \
+                                + gq[5][b] * gx[kk][1][b] + gq[6][b] * gx[kk][2][b]               \
+                                + gq[7][b] * gx[kk][3][b];                                        \
+                    gw += sg[kk][b] * term;                                                       \
+                    sk[b] = sg[kk][b] * w;                                                        \
+                }                                                                                 \
+            } else                                                                                \
+            _Pragma("omp simd reduction(+:gw)")                                                   \
+            for (int64_t b = 0; b < (W); ++b) {                                                   \
+                REAL d = running                                                                  \
+                    ? run[0][b] * r[b] + run[1][b] * r[pw + b] + run[2][b] * r[2 * pw + b]          \
+                      + run[3][b] * r[3 * pw + b]                                                  \
+                    : p[b] * r[b] + p[pw + b] * r[pw + b] + p[2 * pw + b] * r[2 * pw + b]         \
+                      + p[3 * pw + b] * r[3 * pw + b];                                            \
+                REAL sign = d < 0 ? -1 : 1, s = sign * w;                                         \
+                if (running) {                                                                    \
+                    run[0][b] += s * r[b]; run[1][b] += s * r[pw + b];                             \
+                    run[2][b] += s * r[2 * pw + b]; run[3][b] += s * r[3 * pw + b];                 \
+                }                                                                                 \
+                REAL term = r[b] * gq[0][b] + r[pw + b] * gq[1][b] + r[2 * pw + b] * gq[2][b]     \
+                            + r[3 * pw + b] * gq[3][b] + gq[4][b] * DQS_ROW(G, 0, b)              \
+                            + gq[5][b] * DQS_ROW(G, 1, b) + gq[6][b] * DQS_ROW(G, 2, b)           \
+                            + gq[7][b] * DQS_ROW(G, 3, b);                                        \
+                gw += sign * term;                                                                \
+                sk[b] = s;                                                                        \
+            }                                                                                     \
+            if (grad_weights) grad_weights[v * K + k] += gw;                                      \
+            if (w == 0) continue; /* its terms and the rest point get nothing */                  \
+            if (grad_rest) {                                                                      \
+                _Pragma("omp simd")                                                               \
+                for (int64_t b = 0; b < (W); ++b) {                                               \
+                    pl[0][b] += sk[b] * DQS_COLUMN(G, 0, b);                                      \
+                    pl[1][b] += sk[b] * DQS_COLUMN(G, 1, b);                                      \
+                    pl[2][b] += sk[b] * DQS_COLUMN(G, 2, b);                                      \
+                }                                                                                 \
+            }                                                                                     \
+            if (!mine) continue;                                                                  \
+            REAL *m = mine + ((b0 / pw) * J + j) * 20 * pw;                                       \
+            _Pragma("omp simd")                                                                   \
+            for (int64_t b = 0; b < (W); ++b) {                                                   \
+                REAL s = sk[b];                                                                   \
+                m[b] += s * gq[0][b]; m[pw + b] += s * gq[1][b];                                  \
+                m[2 * pw + b] += s * gq[2][b]; m[3 * pw + b] += s * gq[3][b];                     \
+                DQS_OUTER(REAL, m, 0, s * gq[4][b], b); DQS_OUTER(REAL, m, 1, s * gq[5][b], b);               \
+                DQS_OUTER(REAL, m, 2, s * gq[6][b], b); DQS_OUTER(REAL, m, 3, s * gq[7][b], b);               \
+            }                                                                                     \
+        }                                                                                         \
+        if (grad_rest) {                                                                          \
+            REAL px = 0, py = 0, pz = 0;                                                          \
+            for (int64_t b = 0; b < (W); ++b) { px += pl[0][b]; py += pl[1][b]; pz += pl[2][b]; } \
+            grad_rest[3 * v] += px; grad_rest[3 * v + 1] += py; grad_rest[3 * v + 2] += pz;       \
+        }                                                                                         \
+    }
+
+#define DQS_BACKWARD(NAME, REAL, TILES)                                                           \
+void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *rest,              \
+          const REAL *weights, const int64_t *indices, const int64_t *pivots, int running,        \
+          const REAL *real, const REAL *dual, int rigid, REAL eps, const REAL *grad_out,          \
+          REAL *grad_terms, REAL *grad_weights, REAL *grad_rest, REAL *scratch, int threads)      \
+{                                                                                                 \
+    int64_t blocks = (V + VB - 1) / VB, size = ((B + pw - 1) / pw) * J * 20 * pw;                 \
+    if (grad_terms) memset(scratch, 0, sizeof(REAL) * size * threads);                            \
+    _Pragma("omp parallel num_threads(threads) if(threads > 1)")                                  \
+    {                                                                                             \
+        REAL *mine = grad_terms ? scratch + size * omp_get_thread_num() : NULL;                   \
+        REAL g[VB][3][PB];                                                                        \
+        for (int64_t b0 = 0; b0 < B; b0 += pw) {                                                  \
+            int64_t nb = B - b0 < pw ? B - b0 : pw;                                               \
+            const REAL *rtable = real + (b0 / pw) * J * 4 * pw;                                   \
+            const REAL *dtable = dual + (b0 / pw) * J * 16 * pw;                                  \
+            _Pragma("omp for schedule(static) nowait")                                            \
+            for (int64_t blk = 0; blk < blocks; ++blk) {                                          \
+                int64_t v0 = blk * VB, v1 = v0 + VB < V ? v0 + VB : V;                            \
+                BACKWARD_BLOCK_START(REAL, TILES)                                                 \
+                const int full = pw == 16 && nb == 16;                                            \
+                if (K > DQS_STORED_K) { DQS_BACKWARD_BLOCK(REAL, nb, 0, 0) }                      \
+                else if (rigid && full) { DQS_BACKWARD_BLOCK(REAL, 16, 1, 1) }                    \
+                else if (rigid) { DQS_BACKWARD_BLOCK(REAL, nb, 1, 1) }                            \
+                else if (full) { DQS_BACKWARD_BLOCK(REAL, 16, 1, 0) }                             \
+                else { DQS_BACKWARD_BLOCK(REAL, nb, 1, 0) }                                       \
+            }                                                                                     \
+        }                                                                                         \
+    }                                                                                             \
+    if (grad_terms) {                                                                             \
+        SUM_THREAD_SCRATCH(grad_terms, scratch, size, threads);                                   \
+    }                                                                                             \
+}
+
+DQS_BACKWARD(dqs_backward_f32, float, transpose_tiles_f32)
+DQS_BACKWARD(dqs_backward_f64, double, transpose_tiles_f64)

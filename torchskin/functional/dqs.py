@@ -194,6 +194,33 @@ def _bone_terms(
     return real, g.reshape(g.shape[:-2] + (16,)), None
 
 
+class _BoneTerms(torch.autograd.Function):
+    """The ``blender`` bone terms (:func:`_bone_terms`, no bind frames) computed in C, with their
+    analytic backward in C (``dqs_bone_terms_backward``; autograd of the PyTorch formula runs
+    back through 12 unrolled Newton steps instead).
+
+    With ``A = R S`` (``R = polar(A)``, after the reflection sign ``s`` and the singular shift of
+    the C code), a perturbation ``dA`` turns ``R`` by ``dR = R [w]x`` where
+    ``(tr(S) I - S) w = unskew(R^T dA)`` (``S W + W S`` for skew ``W``); the quaternion moves by
+    ``dq = q (0, w) / 2``. So ``g_A = s R [y]x`` with ``y = (tr(S) I - S)^-1 g_w``, and
+    ``g_w = unskew(R^T g_R) + vec(conj(q) g_q) / 2``; ``G = P(q) [A - R | t] / 2`` adds its own
+    terms to ``g_q``, ``g_R`` and ``g_A``, ``g_t``."""
+
+    @staticmethod
+    def forward(ctx, transforms):  # noqa: ANN001, ANN205
+        real, dual, rigid = _kernels.dqs_bone_terms(transforms)
+        ctx.save_for_backward(transforms, real)
+        rigid = torch.tensor(rigid)
+        ctx.mark_non_differentiable(rigid)
+        return real, dual, rigid
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_real, grad_dual, _grad_rigid):  # noqa: ANN001, ANN205
+        transforms, real = ctx.saved_tensors
+        return _kernels.dqs_bone_terms_backward(transforms, real, grad_real, grad_dual)
+
+
 # --------------------------------------------------------------------------- pivots
 
 
@@ -398,20 +425,23 @@ def _validate(
     return joints
 
 
-def _use_kernel(
+def _kernel_mode(
     verts: torch.Tensor,
     weights: torch.Tensor,
     transforms: torch.Tensor,
     nonrigid: str,
     bind_matrices: torch.Tensor | None,
-) -> bool:
-    """Whether the fused kernel replaces the blend: inference (no gradient wanted) on CPU."""
+) -> str | None:
+    """Which fused path replaces the blend on the CPU: ``"inference"`` (the bone terms in C too),
+    ``"autograd"`` (the bone terms in PyTorch, the blend and its backward in C) or None."""
     if verts.dim() != 2 or weights.dim() != 2 or nonrigid != "blender":
-        return False
+        return None
     if bind_matrices is not None and bind_matrices.dim() != 3:
-        return False  # per-pose bind frames: the PyTorch path broadcasts them
+        return None  # per-pose bind frames: the PyTorch path broadcasts them
     inputs = (verts, weights, transforms) + (() if bind_matrices is None else (bind_matrices,))
-    return _kernels.inference_available(*inputs)  # no backward there; the PyTorch path has one
+    if not _kernels.available(*inputs):
+        return None
+    return "autograd" if _kernels.wants_grad(*inputs) else "inference"
 
 
 def dual_quaternion_skinning(
@@ -464,7 +494,22 @@ def dual_quaternion_skinning(
     if indices is None:
         indices = torch.arange(joints, device=weights.device).expand(weights.shape[-2:])
     indices = indices.long()
-    if _use_kernel(verts, weights, transforms, nonrigid, bind_matrices):
+    mode = _kernel_mode(verts, weights, transforms, nonrigid, bind_matrices)
+    if mode == "autograd":
+        batch = transforms.shape[:-3]
+        flat = transforms.reshape((-1, joints, 4, 4))
+        rigid = False
+        if bind_matrices is None:
+            real, dual, rigid = _BoneTerms.apply(flat)
+            rigid = bool(rigid)
+        else:  # the y-keeping rotation: the PyTorch formula and its autograd
+            real, dual = _bone_terms(flat, nonrigid, bind_matrices)[:2]
+        real, dual = real.expand(flat.shape[:2] + (4,)), dual.expand(flat.shape[:2] + (16,))
+        pivots = None if pivot == "running" else _pivot_joints(weights, indices, pivot)
+        eps = eps_for(verts.dtype)
+        posed = _kernels.dqs_blend(verts, weights, indices, pivots, real, dual, eps, rigid)
+        return posed.reshape(batch + verts.shape)
+    if mode == "inference":
         batch = transforms.shape[:-3]
         flat = transforms.reshape((-1, joints, 4, 4))
         terms = None
