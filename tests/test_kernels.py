@@ -228,16 +228,48 @@ def test_dqs_kernel_gradients_match_torch_path(
     assert torch.all(fused[2][..., 3, :] == 0)
 
 
-def test_dqs_kernel_gradcheck(generator) -> None:
-    verts, weights, indices = _rig(13, 4, 3, torch.float64, generator)
-    transforms = _odd_transforms(3, 4, torch.float64, generator)
+def test_dqs_kernel_gradients_with_bind_frames_match_torch_path(generator) -> None:
+    """Bind frames keep PyTorch's bone terms (and their autograd) before the fused blend."""
+    dtype = torch.float64
+    verts, weights, indices = _rig(40, 5, 3, dtype, generator)
+    transforms = _odd_transforms(4, 5, dtype, generator)
+    bind = random_rigid(5, dtype=dtype, generator=generator)
+    upstream = torch.randn(4, 40, 3, dtype=dtype, generator=generator)
+    results = []
+    for kernels in (True, False):
+        inputs = [x.clone().requires_grad_() for x in (weights, transforms)]
+        with _kernels.use_kernels(kernels):
+            out = dual_quaternion_skinning(
+                verts, *inputs[:1], inputs[1], indices, bind_matrices=bind
+            )
+            results.append((out, *torch.autograd.grad(out, inputs, upstream)))
+    assert "_FusedDQSBlendBackward" in _graph_nodes(results[0][0])
+    for a, b in zip(*results, strict=True):
+        assert_close(a, b)
+
+
+@pytest.mark.parametrize(
+    "check", ["gradcheck", pytest.param("gradgradcheck", marks=pytest.mark.slow)]
+)
+def test_dqs_kernel_gradcheck(check: str, generator) -> None:
+    """First derivatives from the C backwards; second ones (create_graph=True) from the PyTorch
+    formulas (blend and bone terms) that they replace."""
+    count, poses = (9, 2) if check == "gradcheck" else (4, 1)  # second order: few inputs
+    verts, weights, indices = _rig(count, 4, 2, torch.float64, generator)
+    transforms = _odd_transforms(poses, 4, torch.float64, generator)
     inputs = tuple(x.clone().requires_grad_() for x in (verts, weights, transforms))
-    for pivot in ("max_weight", "running"):
+    for pivot in ("max_weight", "running") if check == "gradcheck" else ("max_weight",):
 
         def skin(v, w, t, pivot=pivot):  # noqa: ANN001, ANN202
             return dual_quaternion_skinning(v, w, t, indices, pivot=pivot)
 
-        assert torch.autograd.gradcheck(skin, inputs)
+        assert getattr(torch.autograd, check)(skin, inputs)
+        if check == "gradgradcheck":  # the formulas' first derivatives are the C backwards'
+            upstream = torch.randn(poses, count, 3, dtype=torch.float64, generator=generator)
+            plain = torch.autograd.grad(skin(*inputs), inputs, upstream)
+            graph = torch.autograd.grad(skin(*inputs), inputs, upstream, create_graph=True)
+            for a, b in zip(graph, plain, strict=True):
+                assert_close(a.detach(), b)
 
 
 def test_dqs_layer_gradients_take_the_kernels(generator) -> None:

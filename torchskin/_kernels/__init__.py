@@ -44,6 +44,7 @@ __all__ = [
     "dqs_blend",
     "dqs_bone_terms",
     "dqs_bone_terms_backward",
+    "formula_backward",
     "fk_forward",
     "hrbf_table",
     "hrbf_forward",
@@ -569,20 +570,40 @@ def dqs_bone_terms_backward(
     return grad
 
 
+def formula_backward(ctx, formula, inputs: tuple, grads: tuple, extra: int) -> tuple:  # noqa: ANN001
+    """A backward that differentiates ``formula`` (the PyTorch path's, on the saved inputs) with
+    a graph, for double backward (``create_graph=True``), where the C backward has none. The
+    gradients of the inputs that need one, then ``extra`` Nones (the non-tensor arguments)."""
+    needs = ctx.needs_input_grad[: len(inputs)]
+    wanted = [x for x, need in zip(inputs, needs, strict=True) if need]
+    outputs = formula(*inputs)
+    outputs = outputs if isinstance(outputs, tuple) else (outputs,)
+    pairs = [(o, g) for o, g in zip(outputs, grads, strict=True) if g is not None]
+    got = iter(
+        torch.autograd.grad(
+            [o for o, _ in pairs], wanted, [g for _, g in pairs], create_graph=True,
+            allow_unused=True,
+        )
+    )  # fmt: skip
+    return tuple(next(got) if need else None for need in needs) + (None,) * extra
+
+
 class _FusedDQSBlend(torch.autograd.Function):
     """DQS (``blender`` rule) from given bone terms; backward for the rest vertices, the weights
-    and the terms (PyTorch differentiates the terms' own formula, :func:`_bone_terms`)."""
+    and the terms (PyTorch differentiates the terms' own formula, :func:`_bone_terms`). A double
+    backward differentiates ``formula`` (the PyTorch blend) instead."""
 
     @staticmethod
-    def forward(ctx, verts, weights, real, dual, indices, pivots, eps, rigid):  # noqa: ANN001, ANN205
+    def forward(ctx, verts, weights, real, dual, indices, pivots, eps, rigid, formula):  # noqa: ANN001, ANN205
         ctx.save_for_backward(verts, weights, real, dual, indices, pivots)
-        ctx.eps, ctx.rigid = eps, rigid
+        ctx.eps, ctx.rigid, ctx.formula = eps, rigid, formula
         return dqs_forward(verts, weights, indices, pivots, None, eps, (real, dual), rigid)
 
     @staticmethod
-    @torch.autograd.function.once_differentiable
     def backward(ctx, grad):  # noqa: ANN001, ANN205
         verts, weights, real, dual, indices, pivots = ctx.saved_tensors
+        if torch.is_grad_enabled():  # create_graph=True
+            return formula_backward(ctx, ctx.formula, (verts, weights, real, dual), (grad,), 5)
         need_verts, need_weights, need_real, need_dual = ctx.needs_input_grad[:4]
         poses, joints = real.shape[:2]
         count, k = weights.shape
@@ -626,7 +647,7 @@ class _FusedDQSBlend(torch.autograd.Function):
         if need_terms:
             grad_real = _unblocked(grad_terms[:, :, :4], poses) if need_real else None
             grad_dual = _unblocked(grad_terms[:, :, 4:], poses) if need_dual else None
-        return grad_verts, grad_weights, grad_real, grad_dual, None, None, None, None
+        return grad_verts, grad_weights, grad_real, grad_dual, None, None, None, None, None
 
 
 def dqs_blend(
@@ -637,17 +658,20 @@ def dqs_blend(
     real: torch.Tensor,
     dual: torch.Tensor,
     eps: float,
-    rigid: bool = False,
+    rigid: bool,
+    formula,  # noqa: ANN001 - (verts, weights, real, dual) -> (B, V, 3), the PyTorch blend
 ) -> torch.Tensor:
     """Fused DQS (``blender`` rule) from the bone terms of
     :func:`torchskin.functional.dqs._bone_terms`, ``real (B, J, 4)`` and ``dual (B, J, 16)``:
     ``(B, V, 3)``, differentiable (single order) in ``verts (V, 3)``, ``weights (V, K)`` and the
     terms. ``pivots`` as :func:`dqs_forward`; the signs get no gradient, as in PyTorch.
     ``rigid``: the forward blends only the translation columns of the ``G_j`` (as inference
-    does for rotations to round-off); the backward differentiates all 16 entries."""
+    does for rotations to round-off); the backward differentiates all 16 entries. ``formula``
+    is the same blend in PyTorch, differentiated for a double backward."""
     inputs = (verts.contiguous(), weights.contiguous(), real.contiguous(), dual.contiguous())
     pivots = None if pivots is None else pivots.long().contiguous()
-    return _FusedDQSBlend.apply(*inputs, indices.long().contiguous(), pivots, eps, rigid)
+    indices = indices.long().contiguous()
+    return _FusedDQSBlend.apply(*inputs, indices, pivots, eps, rigid, formula)
 
 
 class _FusedFK(torch.autograd.Function):

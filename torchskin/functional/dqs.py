@@ -215,9 +215,19 @@ class _BoneTerms(torch.autograd.Function):
         return real, dual, rigid
 
     @staticmethod
-    @torch.autograd.function.once_differentiable
     def backward(ctx, grad_real, grad_dual, _grad_rigid):  # noqa: ANN001, ANN205
         transforms, real = ctx.saved_tensors
+        if torch.is_grad_enabled():  # create_graph=True: the PyTorch formula, signs aligned
+            sign = torch.where(
+                (_bone_terms(transforms, "blender", None)[0] * real).sum(-1) < 0, -1.0, 1.0
+            )
+
+            def formula(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                r, d = _bone_terms(t, "blender", None)[:2]
+                return r * sign.detach()[..., None], d * sign.detach()[..., None]
+
+            grads = (grad_real, grad_dual)
+            return _kernels.formula_backward(ctx, formula, (transforms,), grads, 0)[0]
         return _kernels.dqs_bone_terms_backward(transforms, real, grad_real, grad_dual)
 
 
@@ -432,8 +442,9 @@ def _kernel_mode(
     nonrigid: str,
     bind_matrices: torch.Tensor | None,
 ) -> str | None:
-    """Which fused path replaces the blend on the CPU: ``"inference"`` (the bone terms in C too),
-    ``"autograd"`` (the bone terms in PyTorch, the blend and its backward in C) or None."""
+    """Which fused path replaces the blend on the CPU: ``"inference"`` (no gradient wanted),
+    ``"autograd"`` (the bone terms, the blend and both backwards in C; bind frames' bone terms
+    in PyTorch) or None (the PyTorch path)."""
     if verts.dim() != 2 or weights.dim() != 2 or nonrigid != "blender":
         return None
     if bind_matrices is not None and bind_matrices.dim() != 3:
@@ -507,7 +518,11 @@ def dual_quaternion_skinning(
         real, dual = real.expand(flat.shape[:2] + (4,)), dual.expand(flat.shape[:2] + (16,))
         pivots = None if pivot == "running" else _pivot_joints(weights, indices, pivot)
         eps = eps_for(verts.dtype)
-        posed = _kernels.dqs_blend(verts, weights, indices, pivots, real, dual, eps, rigid)
+
+        def formula(v, w, r, d):  # noqa: ANN001, ANN202 - the PyTorch blend, for double backward
+            return _positions(*_blend_gather(v, w, indices, (r, d, None), nonrigid, pivot), dim=-1)
+
+        posed = _kernels.dqs_blend(verts, weights, indices, pivots, real, dual, eps, rigid, formula)
         return posed.reshape(batch + verts.shape)
     if mode == "inference":
         batch = transforms.shape[:-3]
