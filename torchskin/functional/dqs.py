@@ -218,13 +218,13 @@ class _BoneTerms(torch.autograd.Function):
     def backward(ctx, grad_real, grad_dual, _grad_rigid):  # noqa: ANN001, ANN205
         transforms, real = ctx.saved_tensors
         if torch.is_grad_enabled():  # create_graph=True: the PyTorch formula, signs aligned
-            sign = torch.where(
-                (_bone_terms(transforms, "blender", None)[0] * real).sum(-1) < 0, -1.0, 1.0
-            )
+            with torch.no_grad():  # the C quaternions' signs against the formula's
+                dot = (_bone_terms(transforms, "blender", None)[0] * real).sum(-1, keepdim=True)
+                sign = torch.where(dot < 0, -1.0, 1.0).to(real.dtype)
 
             def formula(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
                 r, d = _bone_terms(t, "blender", None)[:2]
-                return r * sign.detach()[..., None], d * sign.detach()[..., None]
+                return r * sign, d * sign
 
             grads = (grad_real, grad_dual)
             return _kernels.formula_backward(ctx, formula, (transforms,), grads, 0)[0]
