@@ -273,21 +273,29 @@ def test_dqs_kernel_gradcheck(check: str, generator) -> None:
 
 
 def test_dqs_layer_gradients_take_the_kernels(generator) -> None:
+    """Transforms that want gradients take the fused path over the layer's influence tables;
+    weights that want them too (every dense entry's) take the functional's."""
     verts, weights, indices = _rig(25, 3, 2, torch.float64, generator)
     dense = torch.zeros(25, 3, dtype=torch.float64).scatter_add_(1, indices, weights)
     transforms = random_rigid(2, 3, dtype=torch.float64, generator=generator).requires_grad_()
-    for layer in (
+    sparse_layer, dense_layer = (
         DualQuaternionSkinning(verts, weights, indices),
         DualQuaternionSkinning(verts, dense),
-    ):
+    )
+    learnt = DualQuaternionSkinning(verts, dense)
+    learnt.weights.requires_grad_()
+    for layer in (sparse_layer, dense_layer, learnt):
+        inputs = (transforms, layer.weights) if layer is learnt else (transforms,)
         out = layer(transforms)
         assert "_FusedDQSBlendBackward" in _graph_nodes(out)
-        (grad,) = torch.autograd.grad(out.sum(), transforms)
+        grads = torch.autograd.grad(out.sum(), inputs)
         with _kernels.use_kernels(False):
-            (reference,) = torch.autograd.grad(layer(transforms).sum(), transforms)
-        assert_close(grad, reference)
+            reference = torch.autograd.grad(layer(transforms).sum(), inputs)
+        for a, b in zip(grads, reference, strict=True):
+            assert_close(a, b)
         with torch.no_grad():
             assert_close(layer(transforms), out.detach())
+    assert bool((grads[1][dense == 0] != 0).any())  # learnt dense weights: every entry
 
 
 def test_kernels_switch_off_by_context(generator) -> None:

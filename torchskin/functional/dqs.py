@@ -455,6 +455,36 @@ def _kernel_mode(
     return "autograd" if _kernels.wants_grad(*inputs) else "inference"
 
 
+def fused_with_gradients(
+    verts: torch.Tensor,
+    weights: torch.Tensor,
+    indices: torch.Tensor,
+    transforms: torch.Tensor,
+    pivot: str,
+    pivots: torch.Tensor | None,
+    bind_matrices: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """DQS with the ``blender`` rule where gradients are wanted: the bone terms, the blend and
+    both backwards in C (bind frames' bone terms in PyTorch), a double backward through the
+    PyTorch formulas. ``verts (V, 3)``, ``weights``/``indices (V, K)``, ``transforms (B, J, 4,
+    4)``, ``pivots`` from :func:`_pivot_joints` (None for ``pivot="running"``); ``(B, V, 3)``.
+    Callers check the inputs and :func:`_kernels.available` first."""
+    rigid = False
+    if bind_matrices is None:
+        real, dual, rigid = _BoneTerms.apply(transforms)
+        rigid = bool(rigid)
+    else:  # the y-keeping rotation: the PyTorch formula and its autograd
+        real, dual = _bone_terms(transforms, "blender", bind_matrices)[:2]
+    shape = transforms.shape[:2]
+    real, dual = real.expand(shape + (4,)), dual.expand(shape + (16,))
+
+    def formula(v, w, r, d):  # noqa: ANN001, ANN202 - the PyTorch blend, for double backward
+        return _positions(*_blend_gather(v, w, indices, (r, d, None), "blender", pivot), dim=-1)
+
+    eps = eps_for(verts.dtype)
+    return _kernels.dqs_blend(verts, weights, indices, pivots, real, dual, eps, rigid, formula)
+
+
 def dual_quaternion_skinning(
     verts: torch.Tensor,
     weights: torch.Tensor,
@@ -507,23 +537,10 @@ def dual_quaternion_skinning(
     indices = indices.long()
     mode = _kernel_mode(verts, weights, transforms, nonrigid, bind_matrices)
     if mode == "autograd":
-        batch = transforms.shape[:-3]
         flat = transforms.reshape((-1, joints, 4, 4))
-        rigid = False
-        if bind_matrices is None:
-            real, dual, rigid = _BoneTerms.apply(flat)
-            rigid = bool(rigid)
-        else:  # the y-keeping rotation: the PyTorch formula and its autograd
-            real, dual = _bone_terms(flat, nonrigid, bind_matrices)[:2]
-        real, dual = real.expand(flat.shape[:2] + (4,)), dual.expand(flat.shape[:2] + (16,))
         pivots = None if pivot == "running" else _pivot_joints(weights, indices, pivot)
-        eps = eps_for(verts.dtype)
-
-        def formula(v, w, r, d):  # noqa: ANN001, ANN202 - the PyTorch blend, for double backward
-            return _positions(*_blend_gather(v, w, indices, (r, d, None), nonrigid, pivot), dim=-1)
-
-        posed = _kernels.dqs_blend(verts, weights, indices, pivots, real, dual, eps, rigid, formula)
-        return posed.reshape(batch + verts.shape)
+        posed = fused_with_gradients(verts, weights, indices, flat, pivot, pivots, bind_matrices)
+        return posed.reshape(transforms.shape[:-3] + verts.shape)
     if mode == "inference":
         batch = transforms.shape[:-3]
         flat = transforms.reshape((-1, joints, 4, 4))

@@ -15,6 +15,7 @@ from ..functional.dqs import (
     _pivot_joints,
     blended_skinning,
     dual_quaternion_skinning,
+    fused_with_gradients,
 )
 from ..functional.weights import check_weights, nonzero_influences
 from ._common import _as_float_tensor, kernel_transforms, rederive_after_load, unflatten_posed
@@ -120,9 +121,36 @@ class DualQuaternionSkinning(nn.Module):
         )
         return unflatten_posed(posed, flat, transforms)
 
+    def _kernel_gradients(self, transforms: torch.Tensor) -> torch.Tensor | None:
+        """The fused path with gradients for the transforms (and the rest vertices), over the
+        kernel's influence tables; ``None`` where the functional path must run (weights that
+        want gradients need every dense entry's)."""
+        if self.nonrigid != "blender" or self.bind_matrices is not None:
+            return None
+        if self.weights.requires_grad or not _kernels.available(self.rest_vertices, transforms):
+            return None
+        joints, flat = kernel_transforms(self.rest_vertices, transforms)
+        if (self.num_joints is not None and joints != self.num_joints) or (
+            joints <= self.max_joint_index
+        ):
+            return None  # the functional names the problem
+        if checks_enabled():
+            check_finite("transforms", transforms)
+        posed = fused_with_gradients(
+            self.rest_vertices,
+            self.kernel_weights,
+            self.kernel_indices,
+            flat,
+            self.pivot,
+            self.pivot_joints,
+        )
+        return unflatten_posed(posed, flat, transforms)
+
     def forward(self, transforms: torch.Tensor) -> torch.Tensor:
         """Posed vertices ``(..., V, 3)`` for skinning transforms ``(..., J, 4, 4)``."""
         posed = self._kernel_forward(transforms)
+        if posed is None and _kernels.wants_grad(self.rest_vertices, transforms):
+            posed = self._kernel_gradients(transforms)
         if posed is not None:
             return posed
         return dual_quaternion_skinning(
