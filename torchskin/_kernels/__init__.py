@@ -466,40 +466,18 @@ def dqs_forward(
     library = _library()
     # Every tensor whose pointer goes to C is held by a name until the call returns: a temporary
     # (x.contiguous().data_ptr()) would be freed before the kernel reads it.
-    transforms = None if transforms is None else transforms.contiguous()
     few = poses < _FEW_POSES
     width = _pose_width(poses, _DQS_POSE_BLOCK)
     kernel = "dqs_forward_few" if few else "dqs_forward"
     if terms is None:
-        blocks = -(-poses // width)
-        if few:
-            shapes = ((poses, joints, 4), (poses, joints, 16))
-        else:
-            shapes = ((blocks, joints, 4, width), (blocks, joints, 16, width))
-        real_t = torch.zeros(shapes[0], dtype=verts.dtype)  # zeros: finite padding lanes
-        dual_t = torch.zeros(shapes[1], dtype=verts.dtype)
-        offset = getattr(library, f"dqs_bone_terms_{suffix}")(
-            poses,
-            joints,
-            width,
-            transforms.data_ptr(),
-            real_t.data_ptr(),
-            dual_t.data_ptr(),
-            int(few),
-            _threads(poses * joints * 400),  # a polar decomposition is a few hundred flops
-        )
-        # Rigid bones to rounding (A - R ~ 0): G_j is its translation column, 4 of 16 entries.
-        if offset <= _RIGID_ROUNDING * torch.finfo(verts.dtype).eps:
-            dual_t = (dual_t[:, :, 3::4] if few else dual_t[:, :, 3::4, :]).contiguous()
-            kernel = "dqs_forward_few_rigid" if few else "dqs_forward_rigid"
+        real_t, dual_t, rigid = dqs_bone_terms(transforms, None if few else width)
+    elif few:
+        real_t, dual_t = terms[0].contiguous(), terms[1].contiguous()
     else:
-        real, dual = terms[0], terms[1][..., 3::4] if rigid else terms[1]
-        if few:
-            real_t, dual_t = real.contiguous(), dual.contiguous()
-        else:
-            real_t, dual_t = _blocked(real, width), _blocked(dual, width)
-        if rigid:
-            kernel = "dqs_forward_few_rigid" if few else "dqs_forward_rigid"
+        real_t, dual_t = _blocked(terms[0], width), _blocked(terms[1], width)
+    if rigid:  # rotations to rounding (A - R ~ 0): G_j is its translation column, 4 of 16
+        dual_t = (dual_t[:, :, 3::4] if few else dual_t[:, :, 3::4, :]).contiguous()
+        kernel = "dqs_forward_few_rigid" if few else "dqs_forward_rigid"
     verts, weights = verts.contiguous(), weights.contiguous()
     indices = indices.long().contiguous()
     running = pivots is None
@@ -522,24 +500,33 @@ def dqs_forward(
     return out
 
 
-def dqs_bone_terms(transforms: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, bool]:
+def dqs_bone_terms(
+    transforms: torch.Tensor, width: int | None = None
+) -> tuple[torch.Tensor, torch.Tensor, bool]:
     """The ``blender`` rule's bone terms of ``(B, J, 4, 4)`` transforms in C, as
     :func:`torchskin.functional.dqs._bone_terms` (up to each quaternion's sign, which DQS does
-    not see): ``(real (B, J, 4), dual (B, J, 16), rigid)``, ``rigid`` when every bone is a
-    rotation to round-off (its ``G_j`` is its translation column). No autograd."""
+    not see): ``(real, dual, rigid)``, ``(B, J, 4)`` and ``(B, J, 16)``, or with ``width`` in
+    the kernels' pose blocks, ``(blocks, J, 4, width)`` and ``(blocks, J, 16, width)``;
+    ``rigid`` when every bone is a rotation to round-off (its ``G_j`` is its translation
+    column). No autograd."""
     poses, joints = transforms.shape[:2]
     transforms = transforms.contiguous()
-    real = torch.zeros((poses, joints, 4), dtype=transforms.dtype)
-    dual = torch.zeros((poses, joints, 16), dtype=transforms.dtype)
+    if width is None:
+        shapes = ((poses, joints, 4), (poses, joints, 16))
+    else:
+        blocks = -(-poses // width)
+        shapes = ((blocks, joints, 4, width), (blocks, joints, 16, width))
+    real = torch.zeros(shapes[0], dtype=transforms.dtype)  # zeros: finite padding lanes
+    dual = torch.zeros(shapes[1], dtype=transforms.dtype)
     offset = getattr(_library(), f"dqs_bone_terms_{_suffix(transforms.dtype)}")(
         poses,
         joints,
-        1,
+        width or 1,
         transforms.data_ptr(),
         real.data_ptr(),
         dual.data_ptr(),
-        1,
-        _threads(poses * joints * 400),
+        int(width is None),
+        _threads(poses * joints * 400),  # a polar decomposition is a few hundred flops
     )
     return real, dual, offset <= _RIGID_ROUNDING * torch.finfo(transforms.dtype).eps
 

@@ -97,10 +97,14 @@ class DualQuaternionSkinning(nn.Module):
         self.max_joint_index = int(full.max()) if full.numel() else -1
 
     def _kernel_forward(self, transforms: torch.Tensor) -> torch.Tensor | None:
-        """The fused kernel's result, or ``None`` where the functional path must run."""
+        """The fused kernels' result over the layer's influence tables (inference, or with
+        gradients for the transforms and rest vertices), or ``None`` where the functional path
+        must run (weights that want gradients need every dense entry's)."""
         if self.nonrigid != "blender" or self.bind_matrices is not None:
             return None
-        if not _kernels.inference_available(self.rest_vertices, transforms):
+        if _kernels.wants_grad(self.weights) or not _kernels.available(
+            self.rest_vertices, transforms
+        ):
             return None
         joints, flat = kernel_transforms(self.rest_vertices, transforms)
         if self.num_joints is not None and joints != self.num_joints:
@@ -111,46 +115,16 @@ class DualQuaternionSkinning(nn.Module):
             )
         if checks_enabled():
             check_finite("transforms", transforms)
-        posed = _kernels.dqs_forward(
-            self.rest_vertices,
-            self.kernel_weights,
-            self.kernel_indices,
-            self.pivot_joints,
-            flat,
-            eps_for(transforms.dtype),
-        )
-        return unflatten_posed(posed, flat, transforms)
-
-    def _kernel_gradients(self, transforms: torch.Tensor) -> torch.Tensor | None:
-        """The fused path with gradients for the transforms (and the rest vertices), over the
-        kernel's influence tables; ``None`` where the functional path must run (weights that
-        want gradients need every dense entry's)."""
-        if self.nonrigid != "blender" or self.bind_matrices is not None:
-            return None
-        if self.weights.requires_grad or not _kernels.available(self.rest_vertices, transforms):
-            return None
-        joints, flat = kernel_transforms(self.rest_vertices, transforms)
-        if (self.num_joints is not None and joints != self.num_joints) or (
-            joints <= self.max_joint_index
-        ):
-            return None  # the functional names the problem
-        if checks_enabled():
-            check_finite("transforms", transforms)
-        posed = fused_with_gradients(
-            self.rest_vertices,
-            self.kernel_weights,
-            self.kernel_indices,
-            flat,
-            self.pivot,
-            self.pivot_joints,
-        )
+        tables = (self.rest_vertices, self.kernel_weights, self.kernel_indices)
+        if _kernels.wants_grad(self.rest_vertices, transforms):
+            posed = fused_with_gradients(*tables, flat, self.pivot, self.pivot_joints)
+        else:
+            posed = _kernels.dqs_forward(*tables, self.pivot_joints, flat, eps_for(flat.dtype))
         return unflatten_posed(posed, flat, transforms)
 
     def forward(self, transforms: torch.Tensor) -> torch.Tensor:
         """Posed vertices ``(..., V, 3)`` for skinning transforms ``(..., J, 4, 4)``."""
         posed = self._kernel_forward(transforms)
-        if posed is None and _kernels.wants_grad(self.rest_vertices, transforms):
-            posed = self._kernel_gradients(transforms)
         if posed is not None:
             return posed
         return dual_quaternion_skinning(
