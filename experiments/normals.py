@@ -4,8 +4,12 @@ For each model (the shared glTF models posed through their first clip, the bundl
 and a two-bone tube bent 30..120 degrees) and for LBS and DQS, the posed normals of each kind
 (:mod:`torchskin.functional.normals`) are compared with the area-weighted vertex normals of the
 posed, welded mesh (``recomputed``): median, 95th percentile and maximum angle in degrees, over
-all vertices and over the *blended* vertices (more than one joint in the vertex's 1-ring;
-elsewhere the motion is rigid and every kind is exact). Rest normals are the computed ones (the
+all vertices, over the *blended* vertices (more than one joint in the vertex's 1-ring;
+elsewhere the motion is rigid and every kind is exact) and over the *bending* (pose, vertex)
+pairs (the joints of the 1-ring move relative to each other in that pose). Kinds: ``classic``,
+``smooth`` (the correct formula without the edge terms, the smooth-surface Jacobian of Tarini
+et al.), ``correct`` (with the edge terms, as ``torchskin pose --normals correct``) and
+``exact`` (the jvp route with the edge terms). Rest normals are the computed ones (the
 welded rest mesh's), so the error is the deformation's; the models that ship normals are also
 run with the file's normals, as ``torchskin pose --normals`` does. The cost of each kind is timed
 on one model (float32, 16 poses, ``torch.utils.benchmark``).
@@ -44,7 +48,7 @@ MODELS = [
     "RecursiveSkeletons/RecursiveSkeletons.glb",
     "SimpleSkin/SimpleSkin.gltf",
 ]
-KINDS = ["classic", "correct", "exact"]
+KINDS = ["classic", "smooth", "correct", "exact"]
 SKIN_METHODS = ["lbs", "dqs"]
 FRAME_CHUNK = 4
 
@@ -92,19 +96,38 @@ def blended_mask(surface: fn.SkinnedSurface) -> torch.Tensor:
     return active.sum(-1) > 1
 
 
+def bending_mask(surface: fn.SkinnedSurface, transforms: torch.Tensor) -> torch.Tensor:
+    """``(B, V)``: vertices whose weights vary over the 1-ring, with those joints moving
+    relative to each other in the pose.
+
+    Elsewhere (constant weights, or a rigid pose of the ring such as a limb the clip does not
+    bend) the ring moves by one affine map and every kind is exact, which would put the median
+    of a clip at zero.
+    """
+    active = surface.gradients.abs().sum(-1) > 0  # (V, S): the joints whose weight varies
+    flat = transforms[..., :3, :].flatten(-2)[..., surface.indices, :]  # (B, V, S, 12)
+    spread = (flat - flat[..., :1, :]).abs().amax(-1) * active  # (B, V, S)
+    scale = 1.0 + transforms[..., :3, :].abs().amax((-1, -2, -3))  # (B,)
+    return spread.amax(-1) > 1e-3 * scale[..., None]  # not float noise of equal bones
+
+
 def kind_normals(kind, method, rest, surface, transforms):  # noqa: ANN001, ANN201
     n, w, idx, g = surface.normals, surface.weights, surface.indices, surface.gradients
+    edges = surface.edge_terms
     if kind == "exact":
 
         def deform(v: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
             return METHODS[method](v, weights, idx, transforms)
 
-        return fn.exact_normals(deform, rest, n, w, g)
+        return fn.exact_normals(deform, rest, n, w, g, edge_terms=edges)
+    t = transforms
     functions = {
-        ("lbs", "classic"): lambda: fn.lbs_classic_normals(n, w, transforms, idx),
-        ("lbs", "correct"): lambda: fn.lbs_correct_normals(rest, n, w, g, transforms, idx),
-        ("dqs", "classic"): lambda: fn.dqs_classic_normals(n, w, transforms, idx),
-        ("dqs", "correct"): lambda: fn.dqs_correct_normals(rest, n, w, g, transforms, idx),
+        ("lbs", "classic"): lambda: fn.lbs_classic_normals(n, w, t, idx),
+        ("lbs", "correct"): lambda: fn.lbs_correct_normals(rest, n, w, g, t, idx, edges),
+        ("lbs", "smooth"): lambda: fn.lbs_correct_normals(rest, n, w, g, t, idx),
+        ("dqs", "classic"): lambda: fn.dqs_classic_normals(n, w, t, idx),
+        ("dqs", "correct"): lambda: fn.dqs_correct_normals(rest, n, w, g, t, idx, edge_terms=edges),
+        ("dqs", "smooth"): lambda: fn.dqs_correct_normals(rest, n, w, g, t, idx),
     }
     return functions[method, kind]()
 
@@ -160,6 +183,7 @@ def evaluate(name, faces, surface, rest, transforms, kinds=KINDS, refine=None) -
     posed mesh (``"refined"``, blended vertices), including the coarse recomputed normals.
     """
     mask = blended_mask(surface).numpy()
+    bending = bending_mask(surface, transforms).numpy()
     out, maps = {}, {}
     for method in SKIN_METHODS:
         errors = {kind: [] for kind in kinds}
@@ -180,7 +204,11 @@ def evaluate(name, faces, surface, rest, transforms, kinds=KINDS, refine=None) -
                     fine[kind].append(fn.angle_between(normals, smooth).numpy())
         for kind in kinds:
             e = np.concatenate(errors[kind])
-            out[f"{method} {kind}"] = {"all": stats(e), "blended": stats(e[:, mask])}
+            out[f"{method} {kind}"] = {
+                "all": stats(e),
+                "blended": stats(e[:, mask]),
+                "bending": stats(e[bending]),
+            }
             if refine is not None:
                 out[f"{method} {kind}"]["refined"] = stats(np.concatenate(fine[kind])[:, mask])
             maps[method, kind] = e
@@ -315,7 +343,7 @@ def main(argv: list[str] | None = None) -> dict:
                 cases.append((Path(model).stem, shared / model))
             else:
                 results["skipped"][model] = "not found"
-        model_maps = None
+        model_maps = timing_case = None
         for name, path in cases:
             case = character_case(path, args.frames)
             if case is None:
@@ -334,8 +362,11 @@ def main(argv: list[str] | None = None) -> dict:
                 "frames": int(transforms.shape[0]),
                 **model_stats,
             }
-            if name in ("CesiumMan", "arm") and (model_maps is None or name == "CesiumMan"):
-                model_maps = (name, character, surface, rest, transforms, maps)
+            case = (name, character, surface, rest, transforms, maps)
+            if name in ("Fox", "arm") and (model_maps is None or name == "Fox"):
+                model_maps = case  # the figure: low-poly, where the edge terms matter
+            if name in ("CesiumMan", "arm") and (timing_case is None or name == "CesiumMan"):
+                timing_case = case
             with_file = character_case(path, args.frames, file_normals=True)
             if with_file is not None:
                 file_stats, _ = evaluate(
@@ -344,23 +375,29 @@ def main(argv: list[str] | None = None) -> dict:
                 results["file_normals"][name] = file_stats
     for name, entry in results["models"].items():
         for key in (f"{m} {k}" for m in SKIN_METHODS for k in KINDS):
-            a, b = entry[key]["all"], entry[key]["blended"]
-            rows.append([name, key, a["median"], a["p95"], a["max"], b["median"], b["p95"]])
+            a, b, c = (entry[key][part] for part in ("all", "blended", "bending"))
+            rows.append(
+                [name, key, a["median"], a["p95"], a["max"], b["median"], b["p95"]]
+                + [c["median"], c["p95"]]
+            )
     print("angle error to recomputed normals (deg), computed rest normals")
     header = ["model", "method kind", "median", "p95", "max", "blended med", "blended p95"]
+    header += ["bending med", "bending p95"]
     _rigs.print_table(header, rows, fmt="{:.3f}")
     rows = []
     for name, entry in results["models"].items():
         for m in SKIN_METHODS:
             if "refined" not in entry[f"{m} classic"]:
                 continue
-            cells = [entry[f"{m} {k}"]["refined"] for k in ("classic", "correct", "recomputed")]
+            names = ("classic", "smooth", "correct", "recomputed")
+            cells = [entry[f"{m} {k}"]["refined"] for k in names]
             rows.append([name, m] + [c[q] for c in cells for q in ("median", "p95")])
     print(f"\nblended vertices: angle to the normals of the {args.levels}x subdivided posed mesh")
-    header = ["model", "method", "classic med", "p95", "correct med", "p95", "coarse rec. med"]
+    header = ["model", "method", "classic med", "p95", "smooth med", "p95", "correct med", "p95"]
+    header += ["coarse rec. med"]
     _rigs.print_table([*header, "p95"], rows, fmt="{:.3f}")
     # Cost, on CesiumMan when present (else the arm), 16 poses.
-    name, character, surface, rest, transforms, maps = model_maps
+    name, character, surface = timing_case[:3]
     poses = 4 if args.quick else 16
     times = torch.linspace(0, character.clips[0].end, poses, dtype=torch.float64)
     t16 = character.skinning_transforms(character.clips[0], times, dtype=torch.float64)
@@ -390,13 +427,14 @@ def main(argv: list[str] | None = None) -> dict:
             errors = tube_maps[m, kind][last]
             panels.append((f"{m.upper()} {kind}", posed, rig.faces, errors, tmask, view))
     draw_maps(Path(args.out_png), panels, f"two-bone tube bent {angles[last]:.0f} deg", 10.0)
+    name, character, surface, rest, transforms, maps = model_maps
     faces = character.faces.numpy()
     mask = blended_mask(surface).numpy()
     panels = []
     for m in SKIN_METHODS:
         posed = METHODS[m](rest[:1], surface.weights, surface.indices, transforms[:1])[0].numpy()
         posed = posed[:, [0, 2, 1]] * np.array([1.0, -1.0, 1.0])  # glTF's +Y up -> +Z up
-        for kind in ("classic", "correct"):
+        for kind in ("classic", "smooth", "correct"):
             panels.append((f"{m.upper()} {kind}", posed, faces, maps[m, kind][0], mask, (10, -70)))
     draw_maps(Path(args.out_png_model), panels, f"{name}, first sampled pose", 10.0)
     payload = _rigs.metadata("normals", args, torch.float64)

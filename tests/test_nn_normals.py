@@ -43,13 +43,10 @@ def test_lbs_layer_kinds_match_the_functional(mesh: dict, kind: str, batch: tupl
         expected = fn.lbs_classic_normals(s.normals, s.weights, transforms, s.indices)
     elif kind == "recomputed":
         expected = fn.vertex_normals(posed, mesh["faces"], index_map=s.index_map)
-    elif kind == "correct":
+    else:  # correct, and exact: the closed form's Jacobian with the edge terms
         expected = fn.lbs_correct_normals(
-            mesh["verts"], s.normals, s.weights, s.gradients, transforms, s.indices
+            mesh["verts"], s.normals, s.weights, s.gradients, transforms, s.indices, s.edge_terms
         )
-    else:  # the analytic Jacobian of LBS, all terms kept
-        j0, d = fn._lbs_parts(mesh["verts"], s.weights, s.gradients, transforms, s.indices)
-        expected = fn._first_order(j0, d, s.normals, exact=True)
     atol = 1e-9
     assert_close(normals, expected, atol=atol, rtol=0)
 
@@ -64,10 +61,10 @@ def test_dqs_and_mix_layers(mesh: dict) -> None:
     posed, normals = SkinnedNormals(dqs, f)(transforms)
     assert_close(posed, dqs(transforms))
     args = (v, s.normals, s.weights, s.gradients, transforms, s.indices, "first")
-    assert_close(normals, fn.dqs_correct_normals(*args))
+    correct = fn.dqs_correct_normals(*args, edge_terms=s.edge_terms)
+    assert_close(normals, correct)
     _, exact = SkinnedNormals(dqs, f, kind="exact")(transforms)
-    j0, d = fn._dqs_parts(v, *args[2:], "blender", None)
-    assert_close(exact, fn._first_order(j0, d, s.normals, exact=True))
+    assert_close(exact, correct)
     mix = torch.linspace(0, 1, v.shape[0], dtype=torch.float64)
     layer = LinearDualQuaternionMix(v, weights, mix, indices)
     posed, classic = SkinnedNormals(layer, f, kind="classic")(transforms)
@@ -77,9 +74,11 @@ def test_dqs_and_mix_layers(mesh: dict) -> None:
     )
     _, correct = SkinnedNormals(layer, f, kind="correct")(transforms)
     expected = fn.blended_correct_normals(
-        v, s.normals, s.weights, s.gradients, transforms, mix, s.indices
+        v, s.normals, s.weights, s.gradients, transforms, mix, s.indices, edge_terms=s.edge_terms
     )
     assert_close(correct, expected)
+    _, exact = SkinnedNormals(layer, f, kind="exact")(transforms)
+    assert_close(exact, expected)
 
 
 def test_method_names_and_gradients(mesh: dict) -> None:

@@ -34,6 +34,17 @@ _EPS = {
 }
 
 
+def clamped_norm(x: torch.Tensor, floor: float) -> torch.Tensor:
+    """``max(|x|, floor)`` along the last dim (kept), with a zero gradient below ``floor``.
+
+    Built from the sum of squares: ``torch.linalg.vector_norm`` under nested forward-mode AD
+    (``torch.func.jvp`` of a ``jvp``, the exact normals' edge terms) breaks a later backward pass
+    (PyTorch 2.13: "modified by an inplace operation").
+    """
+    squared_floor = max(floor * floor, torch.finfo(x.dtype).tiny)
+    return (x * x).sum(-1, keepdim=True).clamp_min(squared_floor).sqrt()
+
+
 def broadcast_shapes(*shapes: Sequence[int]) -> torch.Size:
     """The broadcast of ``shapes``, as :func:`torch.broadcast_shapes` computes it.
 

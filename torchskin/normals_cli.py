@@ -2,9 +2,10 @@
 
 - ``classic``: the cofactor of the blended 3x3 (``lbs``), the blended rotation (``dqs``), the
   mix of both (``dqs-lbs-mix``);
-- ``correct``: the first-order normals from the weight gradients, for the same three methods;
-- ``exact``: two Jacobian-vector products of the method itself (any differentiable method of
-  :data:`torchskin.posing.METHODS`, called through the registry);
+- ``correct``: the normals of the Jacobian with the weight gradients and the edge terms (the
+  weight change along each edge of the mesh), in closed form, for the same three methods;
+- ``exact``: the same Jacobian from Jacobian-vector products of the method itself (any
+  differentiable method of :data:`torchskin.posing.METHODS`, called through the registry);
 - ``recomputed``: the area-weighted vertex normals of the posed, welded mesh.
 
 Rest normals are the file's (``Character.normals``) when it has them, else the area-weighted
@@ -188,6 +189,7 @@ def pose_normals(
     options = _options(method, options or {})
     surface = character_surface(character, dtype, device)
     n, w, idx, g = surface.normals, surface.weights, surface.indices, surface.gradients
+    edges = surface.edge_terms
     t = transforms.to(dtype=dtype, device=device)
     dqs = {k: options[k] for k in ("pivot", "nonrigid") if k in options}
     if kind in ("classic", "correct"):
@@ -212,10 +214,11 @@ def pose_normals(
         return fn.blended_classic_normals(n, w, t, options["mix"], idx, **dqs)
     if kind == "correct":
         if method == "lbs":
-            return fn.lbs_correct_normals(rest, n, w, g, t, idx)
+            return fn.lbs_correct_normals(rest, n, w, g, t, idx, edges)
         if method == "dqs":
-            return fn.dqs_correct_normals(rest, n, w, g, t, idx, **dqs)
-        return fn.blended_correct_normals(rest, n, w, g, t, options["mix"], idx, **dqs)
+            return fn.dqs_correct_normals(rest, n, w, g, t, idx, edge_terms=edges, **dqs)
+        mix = options["mix"]
+        return fn.blended_correct_normals(rest, n, w, g, t, mix, idx, edge_terms=edges, **dqs)
     if kind != "exact":
         raise TorchskinError(f"unknown --normals {kind!r}; choose from {', '.join(NORMALS)}")
     skin = METHODS[method]
@@ -231,7 +234,7 @@ def pose_normals(
             return skin(v, weights, idx, t[part], **options, **extra)
 
         try:
-            chunks.append(fn.exact_normals(deform, rest[part], n, w, g))
+            chunks.append(fn.exact_normals(deform, rest[part], n, w, g, edge_terms=edges))
         except TorchskinError as error:
             raise TorchskinError(f"--normals exact with --method {method}: {error}") from None
     return torch.cat(chunks)

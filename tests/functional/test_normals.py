@@ -9,12 +9,9 @@ import torch
 
 from torchskin.errors import ShapeError, TorchskinError
 from torchskin.functional.dqs import dual_quaternion_skinning
-from torchskin.functional.lbs import linear_blend_skinning
+from torchskin.functional.lbs import blend_transforms, linear_blend_skinning
 from torchskin.functional.lie import se3_exp
 from torchskin.functional.normals import (
-    _dqs_parts,
-    _first_order,
-    _lbs_parts,
     angle_between,
     blended_classic_normals,
     blended_correct_normals,
@@ -85,16 +82,20 @@ def kinds(r: dict, transforms: torch.Tensor) -> dict[str, torch.Tensor]:
 
     args = (s.normals, s.weights, transforms, idx)
     grads = (verts, s.normals, s.weights, s.gradients, transforms, idx)
+    edges = {"edge_terms": s.edge_terms}
     shape = batch + verts.shape
+    exact = (rest, s.normals, s.weights, s.gradients)
     return {
         "lbs classic": lbs_classic_normals(*args),
-        "lbs correct": lbs_correct_normals(*grads),
-        "lbs exact": exact_normals(lbs, rest, s.normals, s.weights, s.gradients).reshape(shape),
+        "lbs smooth": lbs_correct_normals(*grads),
+        "lbs correct": lbs_correct_normals(*grads, **edges),
+        "lbs exact": exact_normals(lbs, *exact, **edges).reshape(shape),
         "dqs classic": dqs_classic_normals(*args),
-        "dqs correct": dqs_correct_normals(*grads),
-        "dqs exact": exact_normals(dqs, rest, s.normals, s.weights, s.gradients).reshape(shape),
+        "dqs smooth": dqs_correct_normals(*grads),
+        "dqs correct": dqs_correct_normals(*grads, **edges),
+        "dqs exact": exact_normals(dqs, *exact, **edges).reshape(shape),
         "mix classic": blended_classic_normals(*args[:3], 0.3, idx),
-        "mix correct": blended_correct_normals(*grads[:5], 0.3, idx),
+        "mix correct": blended_correct_normals(*grads[:5], 0.3, idx, **edges),
         "lbs recomputed": recomputed(lbs(rest, s.weights)),
         "dqs recomputed": recomputed(dqs(rest, s.weights)),
     }
@@ -228,11 +229,15 @@ def test_constant_weights_make_classic_equal_correct(dtype: torch.dtype) -> None
     scaled[..., :3, :3] = scaled[..., :3, :3] * torch.tensor([1.5, 0.7, 1.2], dtype=dtype)
     s = surface
     lbs_args = (s.normals, s.weights, scaled, s.indices)
+    assert surface.edge_terms.abs().max() < 1e-6
+    edges = {"edge_terms": s.edge_terms}
     lbs_grads = (verts, s.normals, s.weights, s.gradients, scaled, s.indices)
-    assert_close(lbs_correct_normals(*lbs_grads), lbs_classic_normals(*lbs_args), scale=100)
+    expected = lbs_classic_normals(*lbs_args)
+    assert_close(lbs_correct_normals(*lbs_grads, **edges), expected, scale=100)
     dqs_args = (s.normals, s.weights, transforms, s.indices)
     dqs_grads = (verts, s.normals, s.weights, s.gradients, transforms, s.indices)
-    assert_close(dqs_correct_normals(*dqs_grads), dqs_classic_normals(*dqs_args), scale=100)
+    expected = dqs_classic_normals(*dqs_args)
+    assert_close(dqs_correct_normals(*dqs_grads, **edges), expected, scale=100)
 
 
 def test_classic_lbs_keeps_orientation_under_a_mirror() -> None:
@@ -247,69 +252,124 @@ def test_classic_lbs_keeps_orientation_under_a_mirror() -> None:
     assert_close(normals, recomputed)
 
 
+def _deformer(
+    method: str, transforms: torch.Tensor, indices: torch.Tensor, pivot: str = "max_weight"
+):  # noqa: ANN202
+    if method == "lbs":
+        return lambda v, w: linear_blend_skinning(v, w, transforms, indices)
+    return lambda v, w: dual_quaternion_skinning(v, w, transforms, indices, pivot=pivot)
+
+
 @pytest.mark.parametrize("method", ["lbs", "dqs"])
-def test_analytic_exact_jacobian_equals_jvp(method: str) -> None:
+@pytest.mark.parametrize("with_edges", [False, True])
+def test_closed_form_correct_normals_equal_the_jvp_route(method: str, with_edges: bool) -> None:
     r = rig(joints=4)
     s, verts = r["surface"], r["verts"]
     transforms = bend(4, 0.6, torch.float64, (2,))
-    if method == "lbs":
-        j0, d = _lbs_parts(verts, s.weights, s.gradients, transforms, s.indices)
-
-        def deform(v: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-            return linear_blend_skinning(v, w, transforms, s.indices)
-    else:
-        j0, d = _dqs_parts(
-            verts, s.weights, s.gradients, transforms, s.indices, "max_weight", "blender", None
-        )
-
-        def deform(v: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-            return dual_quaternion_skinning(v, w, transforms, s.indices)
-
-    full = _first_order(j0, d, s.normals, exact=True)
+    edges = s.edge_terms if with_edges else None
+    correct = lbs_correct_normals if method == "lbs" else dqs_correct_normals
+    closed = correct(
+        verts, s.normals, s.weights, s.gradients, transforms, s.indices, edge_terms=edges
+    )
+    deform = _deformer(method, transforms, s.indices)
     rest = verts.expand(2, -1, -1)
-    assert_close(full, exact_normals(deform, rest, s.normals, s.weights, s.gradients), scale=100)
+    exact = exact_normals(deform, rest, s.normals, s.weights, s.gradients, edge_terms=edges)
+    assert_close(closed, exact, scale=100)
 
 
 @pytest.mark.parametrize("pivot", ["max_weight", "first", "running"])
-def test_dqs_correct_with_scaled_bones_matches_jvp_to_first_order(pivot: str) -> None:
+def test_dqs_correct_with_scaled_bones_equals_the_jvp_route(pivot: str) -> None:
     r = rig(joints=3)
     s, verts = r["surface"], r["verts"]
     base = bend(3, 0.5, torch.float64)
     base[..., :3, :3] = base[..., :3, :3] * torch.tensor([1.3, 0.8, 1.1], dtype=torch.float64)
-    j0, d = _dqs_parts(verts, s.weights, s.gradients, base, s.indices, pivot, "blender", None)
+    args = (verts, s.normals, s.weights, s.gradients, base, s.indices, pivot)
+    deform = _deformer("dqs", base, s.indices, pivot)
+    for edges in (None, s.edge_terms):
+        closed = dqs_correct_normals(*args, edge_terms=edges)
+        exact = exact_normals(deform, verts[None], *args[1:4], edge_terms=edges)[0]
+        assert_close(closed, exact, scale=100)
 
-    def deform(v: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-        return dual_quaternion_skinning(v, w, base, s.indices, pivot=pivot)
 
-    exact = exact_normals(deform, verts[None], s.normals, s.weights, s.gradients)[0]
-    assert_close(_first_order(j0, d, s.normals, exact=True), exact, scale=100)
+def _step_rig(n: int = 9) -> dict:
+    """A coarse sheet whose weight jumps from joint 0 to joint 1 across one column of edges."""
+    verts, faces = grid_mesh(n)
+    right = (verts[:, 0] > 1e-9).double()
+    weights = torch.stack([1 - right, right], -1)
+    return {"verts": verts, "faces": faces, "surface": skinned_surface(verts, faces, weights)}
 
 
-def _vs_exact(r: dict, scale: float, method: str) -> float:
+def _flat_triangle_normals(r: dict, posed: torch.Tensor, j0: torch.Tensor) -> torch.Tensor:
+    """Normals of ``J0 + avg_f (posed edges - J0 e) [e1 e2]^+`` over each vertex's corners."""
+    verts, faces = r["verts"], r["faces"]
+    jacobian = torch.zeros_like(j0)
+    area = torch.zeros(verts.shape[0], dtype=verts.dtype)
+    for c in range(3):
+        i, j, k = faces[:, c], faces[:, (c + 1) % 3], faces[:, (c + 2) % 3]
+        rest_edges = torch.stack([verts[j] - verts[i], verts[k] - verts[i]], -1)  # (F, 3, 2)
+        posed_edges = torch.stack(
+            [posed[..., j, :] - posed[..., i, :], posed[..., k, :] - posed[..., i, :]], -1
+        )
+        moved = posed_edges - j0[..., i, :, :] @ rest_edges
+        a = 0.5 * torch.linalg.cross(rest_edges[..., 0], rest_edges[..., 1]).norm(dim=-1)
+        face_jacobian = moved @ torch.linalg.pinv(rest_edges)
+        jacobian = jacobian.index_add(-3, i, a[:, None, None] * face_jacobian)
+        area = area.index_add(0, i, a)
+    jacobian = j0 + jacobian / area[:, None, None]
+    t1, t2 = tangent_frame(r["surface"].normals)
+    pushed = [(jacobian @ t[..., None])[..., 0] for t in (t1, t2)]
+    return torch.nn.functional.normalize(torch.linalg.cross(*pushed), dim=-1)
+
+
+def test_lbs_edge_terms_reproduce_the_posed_flat_triangles() -> None:
+    for r in (rig(joints=3), _step_rig()):
+        s, verts = r["surface"], r["verts"]
+        transforms = bend(s.indices.max() + 1, 0.6, torch.float64, (2,))
+        posed = linear_blend_skinning(verts, s.weights, transforms, s.indices)
+        j0 = blend_transforms(s.weights, transforms, s.indices)[..., :3]
+        expected = _flat_triangle_normals(r, posed, j0)
+        args = (verts, s.normals, s.weights, s.gradients, transforms, s.indices)
+        assert_close(lbs_correct_normals(*args, edge_terms=s.edge_terms), expected, scale=100)
+        smooth = lbs_correct_normals(*args)
+        assert angle_between(smooth, expected).max() > 1.0  # the edge terms really matter
+
+
+def test_edge_terms_vanish_as_the_mesh_is_refined() -> None:
+    sizes = [float(rig(n=n)["surface"].edge_terms.abs().amax()) for n in (9, 17, 33)]
+    assert sizes[1] < 0.6 * sizes[0] and sizes[2] < 0.6 * sizes[1]  # ~ the edge length
+
+
+def test_correct_beats_classic_where_a_weight_jumps_across_one_edge() -> None:
+    r = _step_rig()
     s, verts = r["surface"], r["verts"]
-    transforms = bend(4, scale, torch.float64)
-
-    def lbs(v: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-        return linear_blend_skinning(v, w, transforms, s.indices)
-
-    def dqs(v: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-        return dual_quaternion_skinning(v, w, transforms, s.indices)
-
-    args = (verts, s.normals, s.weights, s.gradients, transforms, s.indices)
-    if method == "lbs":
-        correct, deform = lbs_correct_normals(*args), lbs
-    else:
-        correct, deform = dqs_correct_normals(*args), dqs
-    exact = exact_normals(deform, verts[None], s.normals, s.weights, s.gradients)[0]
-    return float((correct - exact).norm(dim=-1).max())
-
-
-@pytest.mark.parametrize("method", ["lbs", "dqs"])
-def test_first_order_formula_agrees_with_exact_to_first_order(method: str) -> None:
-    r = rig(joints=4)
-    big, small = _vs_exact(r, 0.2, method), _vs_exact(r, 0.02, method)
-    assert big > 1e-5  # the second-order term is really there
-    assert small < 0.02 * big  # ~ scale^2: 100x smaller for a 10x smaller pose
+    x = verts[:, 0]
+    mask = (x > -1e-9) & (x < 0.3)  # the two columns either side of the jump
+    # Bone 1 bends the sheet about the line x = 0.125 (between the columns), as a joint does.
+    angles = torch.tensor([0.5, 1.0, 1.5], dtype=torch.float64)
+    axis = torch.nn.functional.normalize(torch.tensor([0.2, 1.0, 0.1], dtype=torch.float64), dim=0)
+    transforms = torch.eye(4, dtype=torch.float64).repeat(3, 2, 1, 1)
+    rotation = axis_angle_to_matrix(angles[:, None] * axis)
+    pivot = torch.tensor([0.125, 0.0, 0.0], dtype=torch.float64)
+    transforms[:, 1, :3, :3] = rotation
+    transforms[:, 1, :3, 3] = pivot - rotation @ pivot
+    for method in ("lbs", "dqs"):
+        deform = _deformer(method, transforms, s.indices)
+        posed = deform(verts.expand(3, -1, -1), s.weights)
+        reference = vertex_normals(posed, r["faces"])
+        classic_fn = lbs_classic_normals if method == "lbs" else dqs_classic_normals
+        correct_fn = lbs_correct_normals if method == "lbs" else dqs_correct_normals
+        classic = classic_fn(s.normals, s.weights, transforms, s.indices)
+        args = (verts, s.normals, s.weights, s.gradients, transforms, s.indices)
+        correct = correct_fn(*args, edge_terms=s.edge_terms)
+        smooth = correct_fn(*args)
+        errors = {
+            k: angle_between(v, reference)[:, mask]
+            for k, v in {"classic": classic, "correct": correct, "smooth": smooth}.items()
+        }
+        assert errors["correct"].median() < 0.5 * errors["classic"].median(), method
+        assert errors["correct"].quantile(0.95) < 0.5 * errors["classic"].quantile(0.95), method
+        # Without the edge terms the smooth-surface formula is no better than classic here.
+        assert errors["smooth"].quantile(0.95) > errors["correct"].quantile(0.95), method
 
 
 def test_exact_normals_match_finite_differences() -> None:
@@ -331,6 +391,26 @@ def test_exact_normals_match_finite_differences() -> None:
     expected = torch.nn.functional.normalize(torch.linalg.cross(*pushed), dim=-1)
     exact = exact_normals(deform, verts[None], s.normals, s.weights, s.gradients)[0]
     assert_close(exact, expected, atol=1e-7, rtol=0)
+    # The edge terms: sum_c of mixed second differences along axis c and weights S t.
+    h = 1e-4
+    for t, first in zip((t1, t2), list(pushed), strict=True):
+        moved = (s.edge_terms * t[:, None, None, :]).sum(-1)  # (V, S, 3)
+        for c in range(3):
+            axis = torch.zeros(3, dtype=verts.dtype)
+            axis[c] = h
+            y = h * moved[..., c]
+            corners = [
+                deform((verts + a * axis)[None], s.weights + b * y)[0]
+                for a in (1, -1)
+                for b in (1, -1)
+            ]
+            first = first + (corners[0] - corners[1] - corners[2] + corners[3]) / (4 * h * h)
+        pushed.append(first)
+    expected = torch.nn.functional.normalize(torch.linalg.cross(pushed[2], pushed[3]), dim=-1)
+    exact = exact_normals(
+        deform, verts[None], s.normals, s.weights, s.gradients, edge_terms=s.edge_terms
+    )
+    assert_close(exact[0], expected, atol=1e-6, rtol=0)
 
 
 def test_normals_are_unit_and_finite(dtype: torch.dtype) -> None:
@@ -362,14 +442,16 @@ def test_gradcheck_correct_normals() -> None:
     v = verts.clone().requires_grad_(True)
     g = s.gradients.clone().requires_grad_(True)
 
-    def lbs(v: torch.Tensor, g: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        return lbs_correct_normals(v, s.normals, s.weights, g, t, s.indices)
+    e = s.edge_terms.clone().requires_grad_(True)
 
-    def dqs(v: torch.Tensor, g: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        return dqs_correct_normals(v, s.normals, s.weights, g, t, s.indices)
+    def lbs(v: torch.Tensor, g: torch.Tensor, t: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
+        return lbs_correct_normals(v, s.normals, s.weights, g, t, s.indices, e)
 
-    assert torch.autograd.gradcheck(lbs, (v, g, transforms))
-    assert torch.autograd.gradcheck(dqs, (v, g, transforms), fast_mode=True)
+    def dqs(v: torch.Tensor, g: torch.Tensor, t: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
+        return dqs_correct_normals(v, s.normals, s.weights, g, t, s.indices, edge_terms=e)
+
+    assert torch.autograd.gradcheck(lbs, (v, g, transforms, e))
+    assert torch.autograd.gradcheck(dqs, (v, g, transforms, e), fast_mode=True)
 
 
 def test_gradcheck_classic_exact_and_surface() -> None:
@@ -389,9 +471,9 @@ def test_gradcheck_classic_exact_and_surface() -> None:
 
         return exact_normals(deform, verts[None], s.normals, s.weights, s.gradients)
 
-    def surface(v: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def surface(v: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, ...]:
         out = skinned_surface(v, faces, w, weld=False)
-        return out.normals, out.gradients
+        return out.normals, out.gradients, out.edge_terms
 
     assert torch.autograd.gradcheck(classic, (transforms,), fast_mode=True)
     assert torch.autograd.gradcheck(exact, (transforms,), fast_mode=True)
@@ -414,6 +496,10 @@ def test_errors() -> None:
     r = rig(n=3)
     s = r["surface"]
     transforms = bend(3, 0.1, torch.float64)
+    with pytest.raises(ShapeError, match="edge_terms"):
+        lbs_correct_normals(
+            verts, s.normals, s.weights, s.gradients, transforms, s.indices, s.edge_terms[:, :1]
+        )
     with pytest.raises(TorchskinError, match="non-rigid rule 'blender'"):
         dqs_correct_normals(
             verts, s.normals, s.weights, s.gradients, transforms, s.indices, nonrigid="two_phase"

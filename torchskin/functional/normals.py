@@ -8,12 +8,20 @@ the vertex. A deformer ``v' = f(v, w)`` has the surface Jacobian ``J = d v'/d v 
 - **classic**: ``cof(J0) n``, the weight gradients ignored. LBS: ``J0 = M``, the blended 3x3
   (the cofactor ``det(M) M^-T``: no inverse, orientation kept when ``det M < 0``); DQS: the
   blended rotation ``R(c0) n`` (Kavan's ``dqs.cg``).
-- **correct** (first order; Merry et al. 2006, Tarini et al. 2014): ``cof(J0) n + (J0 t1) x
-  (D t2) + (D t1) x (J0 t2)``, i.e. ``cof(J0) n + sum_j (J0 (g_j x n)) x u_j`` with ``u_j =
-  d v'/d w_j`` (LBS: ``u_j = T_j [v; 1] - v'``); it drops the second-order ``(D t1) x (D t2)``.
-- **exact**: ``(J t1) x (J t2)`` for any differentiable deformer, from two forward-mode
+- **correct** (Merry et al. 2006, Tarini et al. 2014): ``(J t1) x (J t2)`` with ``D = sum_j u_j
+  g_j^T`` (``u_j = d v'/d w_j``; LBS: ``u_j = T_j [v; 1] - v'``), computed in closed form; the
+  cross term ``(D t1) x (D t2)`` that Tarini et al. drop is kept (one more cross product, and
+  it matters where a weight changes fast). With **edge terms** ``S_j``
+  (:func:`weight_derivatives`) ``D`` also gets ``sum_j (d u_j / d v) S_j`` (LBS: ``sum_j A_j
+  S_j``): the weight change along each finite edge of the mesh. On a coarse mesh a weight can
+  go from 0 to 1 across one edge, and then the posed triangles differ from the smooth-surface
+  Jacobian at the vertex by as much as the gradient term itself; with the edge terms LBS
+  reproduces each posed flat triangle's edges exactly (DQS to second order), and the terms
+  vanish as the mesh is refined.
+- **exact**: ``(J t1) x (J t2)`` for any differentiable deformer, from forward-mode
   Jacobian-vector products (``torch.func.jvp``) with tangents ``t_k`` of the positions and
-  ``g . t_k`` of the weights; the reference for the analytic forms.
+  ``g . t_k`` of the weights (and nested ones for the edge terms); the reference for the
+  closed forms.
 - **recomputed**: :func:`vertex_normals` of the posed mesh itself.
 
 **Weight gradients** (:func:`weight_gradients`): each weight function is extended linearly over
@@ -23,7 +31,8 @@ non-zero weight at the vertex *or on an adjacent face* (a joint can have a zero 
 and a non-zero gradient there), so the gradients come with **extended weights and indices**
 ``(V, S)``: the vertex's own influences first, in their storage order, then the neighbours'
 joints with weight 0. Every deformer gives the same positions for the extended weights as for the
-original ones (zero weights add nothing), and ``sum_j g_j = 0`` when the weights sum to one.
+original ones (zero weights add nothing), and ``sum_j g_j = 0`` (and ``sum_j S_j = 0``) when the
+weights sum to one.
 
 **Seams**: vertices duplicated along UV or normal seams are welded by position
 (:func:`weld_vertices`) before gradients and recomputed normals are formed, so both are continuous
@@ -71,6 +80,7 @@ __all__ = [
     "vertex_normals",
     "tangent_frame",
     "weight_gradients",
+    "weight_derivatives",
     "skinned_surface",
     "cofactor",
     "lbs_classic_normals",
@@ -97,6 +107,7 @@ class SkinnedSurface(NamedTuple):
         gradients: ``(V, S, 3)`` tangent-plane gradients of the weight functions.
         index_map: ``(V,)`` long welded vertex of each vertex.
         welded_faces: ``(F, 3)`` long faces into the welded vertices.
+        edge_terms: ``(V, S, 3, 3)`` the weights' edge terms (:func:`weight_derivatives`).
     """
 
     normals: torch.Tensor
@@ -105,6 +116,7 @@ class SkinnedSurface(NamedTuple):
     gradients: torch.Tensor
     index_map: torch.Tensor
     welded_faces: torch.Tensor
+    edge_terms: torch.Tensor
 
 
 # --------------------------------------------------------------------------- mesh helpers
@@ -285,12 +297,13 @@ def _pack(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Sum entries per (row, joint) into ``(count, S)`` slots ordered by the lowest priority.
 
-    Returns ``(indices (count, S), weights (count, S), values (count, S, 3))``.
+    Returns ``(indices (count, S), weights (count, S), values (count, S, C))`` for ``values``
+    ``(N, C)``.
     """
     keys = rows * num_joints + joints
     unique, inverse = torch.unique(keys, return_inverse=True)
     size = unique.shape[0]
-    summed = values.new_zeros((size, 3)).index_add(0, inverse, values)
+    summed = values.new_zeros((size, values.shape[-1])).index_add(0, inverse, values)
     weight = weights.new_zeros(size).index_add(0, inverse, weights)
     big = torch.iinfo(torch.long).max
     rank = torch.full((size,), big, dtype=torch.long, device=keys.device)
@@ -305,7 +318,7 @@ def _pack(
     out_index = torch.zeros((count, width), dtype=torch.long, device=keys.device)
     out_index[row, slot] = unique % num_joints
     out_weight = weights.new_zeros((count, width)).index_put((row, slot), weight)
-    out_values = values.new_zeros((count, width, 3)).index_put((row, slot), summed)
+    out_values = values.new_zeros((count, width, values.shape[-1])).index_put((row, slot), summed)
     return out_index, out_weight, out_values
 
 
@@ -343,6 +356,56 @@ def weight_gradients(
     Raises:
         ShapeError, DTypeError, WeightsError: on inconsistent inputs.
     """
+    grads, _, out_weight, out_index = weight_derivatives(
+        verts, faces, weights, indices, normals, index_map
+    )
+    return grads, out_weight, out_index
+
+
+def _corner_edges(p: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Edges ``e_a = p_{c+a} - p_c`` (a = 1, 2) of each corner and the rows of ``[e1 e2]^+``.
+
+    ``p``: the 3 corner positions ``(F, 3)``. Returns ``(edges, rows)``, each ``(F, 3 c, 2 a,
+    3)``; ``[e1 e2]^+ = (E^T E)^-1 E^T`` in closed form (no SVD), a degenerate face's clamped.
+    """
+    edges = torch.stack(
+        [torch.stack([p[(c + 1) % 3] - p[c], p[(c + 2) % 3] - p[c]], dim=1) for c in range(3)],
+        dim=1,
+    )
+    e1, e2 = edges.unbind(2)
+    a, b, c = (e1 * e1).sum(-1), (e1 * e2).sum(-1), (e2 * e2).sum(-1)
+    det = (a * c - b * b).clamp_min(eps_for(edges.dtype))
+    rows = torch.stack(
+        [c[..., None] * e1 - b[..., None] * e2, a[..., None] * e2 - b[..., None] * e1], 2
+    )
+    return edges, rows / det[..., None, None]
+
+
+def weight_derivatives(
+    verts: torch.Tensor,
+    faces: torch.Tensor,
+    weights: torch.Tensor,
+    indices: torch.Tensor | None = None,
+    normals: torch.Tensor | None = None,
+    index_map: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`weight_gradients` and the **edge terms** of the weight functions at each vertex.
+
+    Along an edge ``e`` of a face a weight changes by ``g_f . e`` (``g_f`` its gradient on the
+    face), so LBS moves the edge to ``J e + sum_j (g_jf . e) A_j e``: the second term is as large
+    as the gradient term where a weight changes by O(1) across one edge. A corner's edge term of
+    joint ``j`` is the linear map ``[(g_jf . e1) e1, (g_jf . e2) e2] [e1 e2]^+`` on the face plane
+    (``e1, e2`` the corner's edges); per vertex, its corners' terms averaged with the face areas.
+    With them the correct normals reproduce each posed flat triangle's edges (exactly for LBS);
+    they vanish for weights that are constant, and shrink with the edge length on finer meshes.
+
+    Args:
+        verts, faces, weights, indices, normals, index_map: as :func:`weight_gradients`.
+
+    Returns:
+        ``(gradients (V, S, 3), edge_terms (V, S, 3, 3), weights (V, S), indices (V, S))`` on
+        :func:`weight_gradients`' extended support; the edge terms are not projected.
+    """
     sizes = check_shape("verts", verts, ("V", 3))
     check_shape("weights", weights, ("V", "K"), sizes)
     check_same_float(verts=verts, weights=weights)
@@ -368,8 +431,9 @@ def weight_gradients(
     first = first.scatter_reduce(0, index_map, positions, reduce="amin")
     wverts, wfaces = verts[first], index_map[faces]
     wweights, windices = weights[first], indices[first]
-    # Hat gradients and areas per face.
+    # Hat gradients, areas and corner edges per face.
     p = [wverts[wfaces[:, c]] for c in range(3)]
+    edges, edge_rows = _corner_edges(p)
     cross = torch.linalg.cross(p[1] - p[0], p[2] - p[0])  # (F, 3), |cross| = 2 area
     double_area = torch.linalg.vector_norm(cross, dim=-1)
     squared = (double_area * double_area).clamp_min(eps_for(verts.dtype))
@@ -390,6 +454,13 @@ def weight_gradients(
     keep = (src_w != 0)[:, None].expand(shape)
     values = contrib[:, None].expand(shape + (3,))
     rows, joints, values = target[keep], joints[keep], values[keep]
+    # Edge terms of the same entries: sum_a (value . e_a) e_a (x) row_a at the target corner.
+    corner = torch.arange(3, device=device)[None, :, None, None].expand(shape)[keep]
+    face = torch.arange(nf, device=device)[:, None, None, None].expand(shape)[keep]
+    e, r = edges[face, corner], edge_rows[face, corner]  # (N, 2, 3)
+    along = (values.unsqueeze(1) * e).sum(-1)  # (N, 2)
+    edge_values = torch.einsum("na,nax,nay->nxy", along, e, r).flatten(1)
+    values = torch.cat([values, edge_values], dim=1)  # (N, 3 + 9)
     area = verts.new_zeros(welded_count).index_add(
         0, wfaces.reshape(-1), (0.5 * double_area)[:, None].expand(nf, 3).reshape(-1)
     )
@@ -403,17 +474,18 @@ def weight_gradients(
     own_prio = torch.arange(slots, device=device).expand(count, slots).reshape(-1)
     ring_rows = positions[:, None].expand(count, width).reshape(-1)
     ring_joints = windex[index_map].reshape(-1)
-    ring_values = wgrad[index_map].reshape(-1, 3)
+    ring_values = wgrad[index_map].reshape(-1, 12)
     all_rows = torch.cat([own_rows, ring_rows])
     all_joints = torch.cat([indices.reshape(-1), ring_joints])
     all_prio = torch.cat([own_prio, ring_joints + slots])
-    all_values = torch.cat([verts.new_zeros((count * slots, 3)), ring_values])
+    all_values = torch.cat([verts.new_zeros((count * slots, 12)), ring_values])
     all_weights = torch.cat([weights.reshape(-1), weights.new_zeros(count * width)])
-    out_index, out_weight, grads = _pack(
+    out_index, out_weight, packed = _pack(
         all_rows, all_joints, all_prio, all_values, all_weights, count, num_joints
     )
+    grads, edge_terms = packed[..., :3], packed[..., 3:].unflatten(-1, (3, 3))
     grads = grads - (grads * normals.unsqueeze(-2)).sum(-1, keepdim=True) * normals.unsqueeze(-2)
-    return grads, out_weight, out_index
+    return grads, edge_terms, out_weight, out_index
 
 
 def skinned_surface(
@@ -459,27 +531,21 @@ def skinned_surface(
     else:
         check_shape("normals", normals, (verts.shape[0], 3))
         normals = _normalize(normals.to(verts.dtype))
-    grads, ext_weights, ext_indices = weight_gradients(
+    grads, edge_terms, ext_weights, ext_indices = weight_derivatives(
         verts, faces, weights, indices, normals, index_map
     )
-    return SkinnedSurface(normals, ext_weights, ext_indices, grads, index_map, welded_faces)
+    return SkinnedSurface(
+        normals, ext_weights, ext_indices, grads, index_map, welded_faces, edge_terms
+    )
 
 
 # --------------------------------------------------------------------------- Jacobian parts
 
 
-def _first_order(
-    j0: torch.Tensor, d: torch.Tensor, normals: torch.Tensor, exact: bool = False
-) -> torch.Tensor:
-    """``cof(J0) n + (J0 t1) x (D t2) + (D t1) x (J0 t2)`` (plus ``(D t1) x (D t2)`` if exact)."""
+def _jacobian_normals(jacobian: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
+    """``(J t1) x (J t2) / |.|`` for surface Jacobians ``(..., V, 3, 3)``."""
     t1, t2 = tangent_frame(normals)
-    a1, a2 = _matvec(j0, t1), _matvec(j0, t2)
-    b1, b2 = _matvec(d, t1), _matvec(d, t2)
-    cross = _cross
-    out = cross(a1, a2) + cross(a1, b2) + cross(b1, a2)
-    if exact:
-        out = out + cross(b1, b2)
-    return _normalize(out)
+    return _normalize(_cross(_matvec(jacobian, t1), _matvec(jacobian, t2)))
 
 
 def _blend_gradients(
@@ -501,17 +567,27 @@ def _lbs_parts(
     gradients: torch.Tensor,
     transforms: torch.Tensor,
     indices: torch.Tensor | None,
+    edge_terms: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``J0 = M`` and ``D = sum_j (T_j vbar - v') g_j^T``, each ``(..., V, 3, 3)``.
+    """``J0 = M`` and ``D = sum_j (T_j vbar - v') g_j^T + sum_j A_j S_j``, each ``(..., V, 3, 3)``.
 
     ``sum_j T_j g_jc`` is the blend of the transforms with the gradient components as weights,
-    so no per-influence point is formed.
+    so no per-influence point is formed; ``S_j`` are the edge terms (left out when ``None``).
     """
     blended = blend_transforms(weights, transforms, indices)  # (..., V, 3, 4)
     posed = apply_affine(blended, verts)
     moved = apply_affine(_blend_gradients(gradients, transforms, indices), verts.unsqueeze(-2))
     columns = moved - posed.unsqueeze(-2) * gradients.sum(-2).unsqueeze(-1)  # (..., V, 3 c, 3)
-    return blended[..., :3], columns.transpose(-1, -2)
+    d = columns.transpose(-1, -2)
+    if edge_terms is not None:
+        linear = transforms[..., :3, :3]
+        if indices is None:
+            d = d + torch.einsum("...jab,...vjbc->...vac", linear, edge_terms)
+        else:
+            d = d + torch.einsum(
+                "...vsab,...vsbc->...vac", linear[..., indices.long(), :, :], edge_terms
+            )
+    return blended[..., :3], d
 
 
 def _check_surface(
@@ -520,6 +596,7 @@ def _check_surface(
     weights: torch.Tensor,
     gradients: torch.Tensor | None,
     transforms: torch.Tensor,
+    edge_terms: torch.Tensor | None = None,
 ) -> None:
     sizes = check_shape("normals", normals, ("...", "V", 3))
     check_shape("weights", weights, ("...", sizes["V"], "S"), sizes)
@@ -531,6 +608,9 @@ def _check_surface(
     if gradients is not None:
         check_shape("gradients", gradients, ("...", sizes["V"], sizes["S"], 3), sizes)
         check_same_float(gradients=gradients, transforms=transforms)
+    if edge_terms is not None:
+        check_shape("edge_terms", edge_terms, ("...", sizes["V"], sizes["S"], 3, 3), sizes)
+        check_same_float(edge_terms=edge_terms, transforms=transforms)
 
 
 def lbs_classic_normals(
@@ -562,8 +642,9 @@ def lbs_correct_normals(
     gradients: torch.Tensor,
     transforms: torch.Tensor,
     indices: torch.Tensor | None = None,
+    edge_terms: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Correct LBS normals to first order: ``cof(M) n + sum_j (M (g_j x n)) x u_j``.
+    """Correct LBS normals ``(J t1) x (J t2)``, ``J = M + sum_j u_j g_j^T + sum_j A_j S_j``.
 
     Args:
         verts: ``(..., V, 3)`` rest vertices.
@@ -573,13 +654,16 @@ def lbs_correct_normals(
         gradients: ``(..., V, S, 3)`` weight gradients in the tangent planes.
         transforms: ``(..., J, 4, 4)``.
         indices: ``(V, S)`` joint indices, or ``None``.
+        edge_terms: ``(..., V, S, 3, 3)`` the edge terms ``S_j`` (:func:`weight_derivatives`,
+            ``SkinnedSurface.edge_terms``); ``None`` leaves them out (the smooth-surface
+            formula, for meshes fine enough that no weight jumps across one edge).
 
     Returns:
         ``(..., V, 3)`` unit normals.
     """
-    _check_surface(verts, normals, weights, gradients, transforms)
-    j0, d = _lbs_parts(verts, weights, gradients, transforms, indices)
-    return _first_order(j0, d, normals)
+    _check_surface(verts, normals, weights, gradients, transforms, edge_terms)
+    j0, d = _lbs_parts(verts, weights, gradients, transforms, indices, edge_terms)
+    return _jacobian_normals(j0 + d, normals)
 
 
 # --------------------------------------------------------------------------- DQS
@@ -642,8 +726,12 @@ def _dqs_parts(
     pivot: str,
     nonrigid: str,
     bind_matrices: torch.Tensor | None,
+    edge_terms: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``J0 = d v'/d v`` (weights fixed) and ``D = sum_j (d v'/d w_j) g_j^T`` of DQS."""
+    """``J0 = d v'/d v`` (weights fixed) and ``D = sum_j u_j g_j^T + (d u_j / d v) S_j`` of DQS.
+
+    ``u_j = d v'/d w_j``; the edge terms ``S_j`` are left out when ``None``.
+    """
     if nonrigid != "blender":
         raise TorchskinError(
             f"correct DQS normals support the non-rigid rule 'blender', got {nonrigid!r}; use "
@@ -686,7 +774,70 @@ def _dqs_parts(
     n2 = norm2.unsqueeze(-2)
     u = (2.0 / n2) * dp - (2.0 * dn / (n2 * n2)) * p.unsqueeze(-2)  # (..., V, S, 3)
     d = (u.unsqueeze(-1) * gradients.unsqueeze(-2)).sum(-3)  # (..., V, 3, 3)
+    if edge_terms is not None:
+        d = d + _dqs_edge_term(b0, norm2, h, sq, sg, edge_terms)
     return j0, d
+
+
+def _levi_civita(like: torch.Tensor) -> torch.Tensor:
+    """``(3, 3, 3)`` the permutation symbol ``eps_ilm`` in ``like``'s dtype and device."""
+    eps = torch.zeros((3, 3, 3), dtype=like.dtype, device=like.device)
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        eps[i, j, k], eps[i, k, j] = 1.0, -1.0
+    return eps
+
+
+def _skew(v: torch.Tensor) -> torch.Tensor:
+    """``[v]x``, ``(..., 3) -> (..., 3, 3)``."""
+    return torch.einsum("ilm,...l->...im", _levi_civita(v), v)
+
+
+def _dqs_edge_term(
+    b0: torch.Tensor,
+    norm2: torch.Tensor,
+    h: torch.Tensor,
+    sq: torch.Tensor,
+    sg: torch.Tensor,
+    edge_terms: torch.Tensor,
+) -> torch.Tensor:
+    """``sum_j (d u_j / d v) S_j``, ``(..., V, 3, 3)``, in closed form.
+
+    DQS is ``v' = v + 2 p(b0, be, v) / N`` (``N = |b0|^2``) with ``p = d0 x (d0 x v + a0 v + de)
+    + a0 de - ae d0``, linear in ``(be, v)``. Moving ``v`` by ``y`` (so ``be`` by ``H y``) and
+    bone ``j``'s weight (``b0`` by ``q_j``, ``be`` by ``G_j [v; 1]``, ``H y`` by ``G_j y``) gives
+    the mixed derivative ``2 p_mixed / N - 2 N'_j p_y / N^2`` with ``p_y = M_p y`` and ``p_mixed
+    = qd_j x M_in y + d0 x (qd_j x y + qa_j y) + qa_j Hd y - (Ha . y) qd_j + (d0 x + a0) Gd_j y
+    - (Ga_j . y) d0``, ``M_in y = d0 x y + a0 y + Hd y``. Every term is linear in ``y = S_j``
+    and in bone ``j``'s quaternion parts, so the influences are summed first, into ``sum_j qd_j
+    (x) S_j``, ``sum_j qa_j S_j`` and ``sum_j G_j S_j``, and no per-influence 3x3 is formed.
+    """
+    eps = _levi_civita(b0)
+    a0, d0 = b0[..., :1, None], b0[..., 1:]  # (..., V, 1, 1), (..., V, 3)
+    ha, hd = h[..., 0, :], h[..., 1:, :]  # (..., V, 3), (..., V, 3, 3)
+    eye = torch.eye(3, dtype=b0.dtype, device=b0.device)
+    d0x = _skew(d0)
+    m_in = d0x + a0 * eye + hd  # y -> d0 x y + a0 y + Hd y
+    m_p = d0x @ m_in + a0 * hd - d0.unsqueeze(-1) * ha.unsqueeze(-2)  # y -> p(y)
+    # Per-vertex sums over the influences of their quaternion parts times S_j.
+    q_d = torch.einsum("...vkl,...vknj->...vlnj", sq[..., 1:], edge_terms)  # (..., V, 3, 3, 3)
+    q_a = torch.einsum("...vk,...vknj->...vnj", sq[..., 0], edge_terms)  # (..., V, 3, 3)
+    gs = torch.einsum("...vkan,...vknj->...vaj", sg[..., :3], edge_terms)  # (..., V, 4, 3)
+    gs_a, gs_d = gs[..., 0, :], gs[..., 1:, :]
+    cross_in = torch.einsum("ilm,...mn,...lnj->...ij", eps, m_in, q_d)  # sum_j [qd_j]x M_in S_j
+    cross_q = torch.einsum("ilm,...lmj->...ij", eps, q_d)  # sum_j [qd_j]x S_j
+    ha_q = torch.einsum("...n,...inj->...ij", ha, q_d)  # sum_j qd_j (Ha . S_j)
+    mixed = (
+        cross_in
+        + d0x @ (cross_q + q_a)
+        + hd @ q_a
+        - ha_q
+        + d0x @ gs_d
+        + a0 * gs_d
+        - d0.unsqueeze(-1) * gs_a.unsqueeze(-2)
+    )
+    dn = 2.0 * (a0 * q_a + torch.einsum("...l,...lnj->...nj", d0, q_d))  # sum_j N'_j S_j
+    n = norm2[..., None]
+    return (2.0 / n) * mixed - (2.0 / (n * n)) * (m_p @ dn)
 
 
 def dqs_classic_normals(
@@ -730,13 +881,14 @@ def dqs_correct_normals(
     pivot: str = "max_weight",
     nonrigid: str = "blender",
     bind_matrices: torch.Tensor | None = None,
+    edge_terms: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Correct DQS normals to first order: ``cof(J0) n + sum_j (J0 (g_j x n)) x u_j``.
+    """Correct DQS normals ``(J t1) x (J t2)``, ``J = J0 + sum_j u_j g_j^T + (d u_j/d v) S_j``.
 
     ``J0`` is the Jacobian of DQS in the position with the weights fixed (the blended rotation
-    for rigid bones; the blender rule's per-vertex translations add to it for scaled bones) and
+    for rigid bones; the blender rule's per-vertex translations add to it for scaled bones),
     ``u_j = d v' / d w_j`` the derivative of the normalised blend along bone ``j``'s signed dual
-    quaternion.
+    quaternion, and ``S_j`` the edge terms.
 
     Args:
         verts: ``(..., V, 3)`` rest vertices.
@@ -748,6 +900,7 @@ def dqs_correct_normals(
         pivot: as :func:`~torchskin.functional.dqs.dual_quaternion_skinning`.
         nonrigid: ``"blender"`` only (use :func:`exact_normals` for ``"two_phase"``).
         bind_matrices: as :func:`~torchskin.functional.dqs.dual_quaternion_skinning`.
+        edge_terms: as :func:`lbs_correct_normals`.
 
     Returns:
         ``(..., V, 3)`` unit normals.
@@ -755,11 +908,11 @@ def dqs_correct_normals(
     Raises:
         TorchskinError: for ``nonrigid="two_phase"`` or unknown option names.
     """
-    _check_surface(verts, normals, weights, gradients, transforms)
+    _check_surface(verts, normals, weights, gradients, transforms, edge_terms)
     j0, d = _dqs_parts(
-        verts, weights, gradients, transforms, indices, pivot, nonrigid, bind_matrices
+        verts, weights, gradients, transforms, indices, pivot, nonrigid, bind_matrices, edge_terms
     )
-    return _first_order(j0, d, normals)
+    return _jacobian_normals(j0 + d, normals)
 
 
 def _mix_factor(mix: torch.Tensor | float, like: torch.Tensor) -> torch.Tensor:
@@ -816,8 +969,9 @@ def blended_correct_normals(
     pivot: str = "max_weight",
     nonrigid: str = "blender",
     bind_matrices: torch.Tensor | None = None,
+    edge_terms: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Correct normals of the LBS/DQS mix to first order (the mixed ``J0`` and ``D``).
+    """Correct normals of the LBS/DQS mix: the mixed Jacobian ``(1 - m) J_lbs + m J_dqs``.
 
     Args:
         verts: ``(..., V, 3)`` rest vertices.
@@ -830,17 +984,18 @@ def blended_correct_normals(
         pivot: as :func:`dqs_correct_normals`.
         nonrigid: as :func:`dqs_correct_normals`.
         bind_matrices: as :func:`dqs_correct_normals`.
+        edge_terms: as :func:`lbs_correct_normals`.
 
     Returns:
         ``(..., V, 3)`` unit normals.
     """
-    _check_surface(verts, normals, weights, gradients, transforms)
-    j_lbs, d_lbs = _lbs_parts(verts, weights, gradients, transforms, indices)
+    _check_surface(verts, normals, weights, gradients, transforms, edge_terms)
+    j_lbs, d_lbs = _lbs_parts(verts, weights, gradients, transforms, indices, edge_terms)
     j_dqs, d_dqs = _dqs_parts(
-        verts, weights, gradients, transforms, indices, pivot, nonrigid, bind_matrices
+        verts, weights, gradients, transforms, indices, pivot, nonrigid, bind_matrices, edge_terms
     )
-    m = _mix_factor(mix, j_lbs)
-    return _first_order(j_lbs + m * (j_dqs - j_lbs), d_lbs + m * (d_dqs - d_lbs), normals)
+    lbs, dqs = j_lbs + d_lbs, j_dqs + d_dqs
+    return _jacobian_normals(lbs + _mix_factor(mix, lbs) * (dqs - lbs), normals)
 
 
 # --------------------------------------------------------------------------- exact
@@ -853,11 +1008,14 @@ def exact_normals(
     weights: torch.Tensor,
     gradients: torch.Tensor,
     return_positions: bool = False,
+    edge_terms: torch.Tensor | None = None,
 ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """Exact normals ``(J t1) x (J t2)`` of any differentiable deformer, by forward-mode AD.
 
     Two Jacobian-vector products of ``deform`` (``torch.func.jvp``) push the rest tangents
-    forward: tangent ``t_k`` of the positions and ``g . t_k`` of the weights.
+    forward: tangent ``t_k`` of the positions and ``g . t_k`` of the weights. With edge terms,
+    ``sum_j d^2 v' / (d v d w_j) [S_j t_k]`` is added, by nested products (three per tangent):
+    for LBS and DQS this is the Jacobian of their correct normals.
 
     Args:
         deform: ``deform(verts, weights) -> (..., V, 3)`` posed vertices (a closure over the
@@ -869,6 +1027,8 @@ def exact_normals(
         weights: ``(..., V, S)`` weights, as ``deform`` takes them (the extended support).
         gradients: ``(..., V, S, 3)`` weight gradients, the batch dims of ``weights``.
         return_positions: also return the posed vertices.
+        edge_terms: ``(..., V, S, 3, 3)`` the edge terms (:func:`weight_derivatives`), or
+            ``None``.
 
     Returns:
         ``(..., V, 3)`` unit normals, or ``(normals, positions)``.
@@ -881,6 +1041,9 @@ def exact_normals(
     check_shape("weights", weights, ("...", sizes["V"], "S"), sizes)
     check_shape("gradients", gradients, weights.shape + (3,))
     check_same_float(verts=verts, normals=normals, weights=weights, gradients=gradients)
+    if edge_terms is not None:
+        check_shape("edge_terms", edge_terms, weights.shape + (3, 3))
+        check_same_float(verts=verts, edge_terms=edge_terms)
     t1, t2 = tangent_frame(normals)
     pushed = []
     posed = None
@@ -895,6 +1058,9 @@ def exact_normals(
             posed, out = torch.func.jvp(
                 deform, (verts, weights), (tangent.expand(verts.shape), tangent_w)
             )
+            if edge_terms is not None:
+                moved = _matvec(edge_terms, tangent.unsqueeze(-2))  # (..., V, S, 3): S_j t
+                out = out + _mixed_pushforward(deform, verts, weights, moved)
         except (RuntimeError, NotImplementedError) as error:
             first = str(error).strip().splitlines()[0] if str(error).strip() else type(error)
             raise TorchskinError(
@@ -905,6 +1071,32 @@ def exact_normals(
         pushed.append(out)
     result = _normalize(torch.linalg.cross(pushed[0], pushed[1]))
     return (result, posed) if return_positions else result
+
+
+def _mixed_pushforward(
+    deform: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    verts: torch.Tensor,
+    weights: torch.Tensor,
+    moved: torch.Tensor,
+) -> torch.Tensor:
+    """``sum_j d^2 v' / (d v d w_j) [y_j]`` for ``y = moved (..., V, S, 3)``.
+
+    ``sum_c`` of the mixed derivative along position axis ``c`` and weight direction ``y_c``.
+    """
+    verts, weights = verts.contiguous(), weights.contiguous()  # nested duals need own memory
+    total = torch.zeros(())
+    no_weights = torch.zeros(weights.shape, dtype=weights.dtype, device=weights.device)
+    for c in range(3):
+        axis = torch.zeros(verts.shape, dtype=verts.dtype, device=verts.device)
+        axis[..., c] = 1.0
+
+        def along_axis(v: torch.Tensor, w: torch.Tensor, axis: torch.Tensor = axis) -> torch.Tensor:
+            return torch.func.jvp(deform, (v, w), (axis, no_weights))[1]
+
+        direction = moved[..., c].expand(weights.shape).contiguous()
+        mixed = torch.func.jvp(along_axis, (verts, weights), (torch.zeros_like(axis), direction))
+        total = total + mixed[1]
+    return total
 
 
 def angle_between(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

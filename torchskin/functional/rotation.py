@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import torch
 
-from .._utils import broadcast_shapes, check_float, check_shape, eps_for
+from .._utils import broadcast_shapes, check_float, check_shape, clamped_norm, eps_for
 
 __all__ = [
     "xyzw_to_wxyz",
@@ -65,8 +65,7 @@ def wxyz_to_xyzw(quaternions: torch.Tensor) -> torch.Tensor:
 def quaternion_normalize(quaternions: torch.Tensor) -> torch.Tensor:
     """Scale quaternions to unit norm, ``(..., 4) -> (..., 4)``; a zero quaternion stays zero."""
     check_shape("quaternions", quaternions, ("...", 4))
-    norm = torch.linalg.vector_norm(quaternions, dim=-1, keepdim=True)
-    return quaternions / norm.clamp_min(eps_for(quaternions.dtype))
+    return quaternions / clamped_norm(quaternions, eps_for(quaternions.dtype))
 
 
 def quaternion_standardize(quaternions: torch.Tensor) -> torch.Tensor:

@@ -114,6 +114,7 @@ class SkinnedNormals(nn.Module):
         self.register_buffer("surface_weights", surface.weights)
         self.register_buffer("surface_indices", surface.indices)
         self.register_buffer("weight_gradients", surface.gradients)
+        self.register_buffer("edge_terms", surface.edge_terms)
         self.register_buffer("index_map", surface.index_map)
 
     def _read_layer(self, layer: nn.Module) -> tuple:
@@ -156,14 +157,14 @@ class SkinnedNormals(nn.Module):
     def forward(self, transforms: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(vertices (..., V, 3), normals (..., V, 3))`` for transforms ``(..., J, 4, 4)``."""
         n, w, idx = self.rest_normals, self.surface_weights, self.surface_indices
-        g, rest = self.weight_gradients, self.rest_vertices
+        g, rest, edges = self.weight_gradients, self.rest_vertices, self.edge_terms
         batch = transforms.shape[:-3]
         flat = transforms.reshape((-1,) + transforms.shape[-3:])  # registry methods: (N, J, 4, 4)
         shape = batch + rest.shape
         verts = rest.expand(flat.shape[:1] + rest.shape)
         if self.kind == "exact":
             normals, posed = fn.exact_normals(
-                self._deform(flat), verts, n, w, g, return_positions=True
+                self._deform(flat), verts, n, w, g, return_positions=True, edge_terms=edges
             )
             return posed.reshape(shape), normals.reshape(shape)
         if self.layer is not None:
@@ -177,12 +178,16 @@ class SkinnedNormals(nn.Module):
         if self.method == "lbs":
             if self.kind == "classic":
                 return posed, fn.lbs_classic_normals(n, w, transforms, idx)
-            return posed, fn.lbs_correct_normals(rest, n, w, g, transforms, idx)
+            return posed, fn.lbs_correct_normals(rest, n, w, g, transforms, idx, edges)
         if self.method == "dqs":
             if self.kind == "classic":
                 return posed, fn.dqs_classic_normals(n, w, transforms, idx, **dqs)
-            return posed, fn.dqs_correct_normals(rest, n, w, g, transforms, idx, **dqs)
+            return posed, fn.dqs_correct_normals(
+                rest, n, w, g, transforms, idx, edge_terms=edges, **dqs
+            )
         mix = opts.get("mix", 0.5)
         if self.kind == "classic":
             return posed, fn.blended_classic_normals(n, w, transforms, mix, idx, **dqs)
-        return posed, fn.blended_correct_normals(rest, n, w, g, transforms, mix, idx, **dqs)
+        return posed, fn.blended_correct_normals(
+            rest, n, w, g, transforms, mix, idx, edge_terms=edges, **dqs
+        )
