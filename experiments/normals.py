@@ -264,6 +264,8 @@ def timing(surface, rest, transforms, faces) -> dict:  # noqa: ANN001
 
     s = fn.SkinnedSurface(*(x.float() if x.dtype.is_floating_point else x for x in surface))
     r, t = rest.float(), transforms.float()
+    if torch.equal(r, r[:1].expand_as(r)):  # no morph targets: one rest mesh, a view as the
+        r = r[:1].expand_as(r)  # loader and the layers give it
     out = {}
     for method in SKIN_METHODS:
 

@@ -45,6 +45,17 @@ def clamped_norm(x: torch.Tensor, floor: float) -> torch.Tensor:
     return (x * x).sum(-1, keepdim=True).clamp_min(squared_floor).sqrt()
 
 
+def drop_broadcast_dims(x: torch.Tensor, dims: int) -> torch.Tensor:
+    """``x`` without the leading dims that are broadcast views (stride 0), down to ``dims`` dims.
+
+    A rest mesh expanded over poses (``Character.rest_vertices_at`` without morph targets) then
+    takes the unbatched routes; the caller expands the result back to the batch.
+    """
+    while x.dim() > dims and x.shape[0] > 0 and x.stride(0) == 0:
+        x = x[0]
+    return x
+
+
 def broadcast_shapes(*shapes: Sequence[int]) -> torch.Size:
     """The broadcast of ``shapes``, as :func:`torch.broadcast_shapes` computes it.
 

@@ -581,3 +581,25 @@ def test_robot_expressive_100x_armature_scale_is_exact(shared_data: Path, rule: 
     expected = 100.0 * dual_quaternion_skinning(rest, *args, rigid, character.joint_indices)
     diagonal = _diagonal(out.reshape(-1, 3))
     torch.testing.assert_close(out, expected, atol=1e-5 * diagonal, rtol=0)
+
+
+def test_a_rest_mesh_expanded_over_poses_matches_batched_rest(generator, monkeypatch):
+    verts, indices, values, _, _ = _rig(generator)
+    transforms = random_rigid(4, 5, dtype=torch.float64, generator=generator)
+    expected = dual_quaternion_skinning(
+        verts.expand(4, -1, -1).contiguous(), values, transforms, indices
+    )
+    seen = []
+    unbatched = dqs_module.dual_quaternion_skinning
+
+    def spy(verts, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
+        seen.append(verts.dim())
+        return unbatched(verts, *args, **kwargs)
+
+    monkeypatch.setattr(dqs_module, "dual_quaternion_skinning", spy)
+    rest = verts.clone().requires_grad_(True)
+    posed = spy(rest.expand(4, -1, -1), values, transforms, indices)
+    assert seen == [3, 2]  # the expanded call hands the unbatched rest on
+    assert_close(posed, expected)
+    posed.sum().backward()
+    assert rest.grad.shape == verts.shape and torch.isfinite(rest.grad).all()

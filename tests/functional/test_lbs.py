@@ -415,3 +415,26 @@ def test_general_linear_skinning_matrix_shape_error(generator):
         ShapeError, match=r"`matrix` must have shape \(3V, 12J\) with J=4, got \(27, 60\)"
     ):
         lbs.general_linear_skinning(x, transforms[:4])
+
+
+def test_a_rest_mesh_expanded_over_poses_takes_the_unbatched_route(generator, monkeypatch):
+    verts, indices, values, dense, _ = _rig(generator)
+    transforms = _affine(4, 5, generator=generator)
+    expected = lbs.linear_blend_skinning(
+        verts.expand(4, -1, -1).contiguous(), values, transforms, indices
+    )
+
+    def batched_route(*args):  # noqa: ANN002, ANN202
+        raise AssertionError("the per-vertex matrix fallback was taken")
+
+    monkeypatch.setattr(lbs, "blend_transforms", batched_route)
+    rest = verts.clone().requires_grad_(True)
+    for weights, idx in ((values, indices), (dense, None)):
+        posed = lbs.linear_blend_skinning(rest.expand(4, -1, -1), weights, transforms, idx)
+        assert_close(posed, expected)
+    posed.sum().backward()
+    assert rest.grad.shape == verts.shape and torch.isfinite(rest.grad).all()
+    # Unbatched transforms: the result keeps the rest's batch.
+    single = lbs.linear_blend_skinning(verts.expand(4, -1, -1), values, transforms[0], indices)
+    assert single.shape == (4, *verts.shape)
+    assert_close(single[3], expected[0])

@@ -519,3 +519,15 @@ def test_errors() -> None:
 
     with pytest.raises(TorchskinError, match="forward-mode AD"):
         exact_normals(deform, verts, s.normals, s.weights, s.gradients)
+
+
+def test_expanded_and_batched_rest_give_the_same_normals() -> None:
+    r = rig(joints=3)
+    s, verts = r["surface"], r["verts"]
+    transforms = bend(3, 0.5, torch.float64, (2,))
+    args = (s.normals, s.weights, s.gradients, transforms, s.indices)
+    for correct in (lbs_correct_normals, dqs_correct_normals):
+        expanded = correct(verts.expand(2, -1, -1), *args, edge_terms=s.edge_terms)
+        batched = correct(verts.expand(2, -1, -1).contiguous(), *args, edge_terms=s.edge_terms)
+        assert_close(expanded, batched)
+        assert expanded.shape == (2, *verts.shape)

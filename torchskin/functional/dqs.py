@@ -78,6 +78,7 @@ from .._utils import (
     check_same_float,
     check_shape,
     checks_enabled,
+    drop_broadcast_dims,
     eps_for,
 )
 from ..errors import TorchskinError, ValueCheckError
@@ -532,6 +533,12 @@ def dual_quaternion_skinning(
         args = (verts, weights, transforms, indices, pivot, nonrigid, bind_matrices)
         return _precision.run_upcast(dual_quaternion_skinning, *args, agree=3)
     joints = _validate(verts, weights, transforms, indices, pivot, nonrigid, bind_matrices)
+    shared = drop_broadcast_dims(verts, 2), drop_broadcast_dims(weights, 2)
+    if shared[0].dim() < verts.dim() or shared[1].dim() < weights.dim():  # one rest for all poses
+        batch = broadcast_shapes(verts.shape[:-2], weights.shape[:-2], transforms.shape[:-3])
+        args = (transforms, indices, pivot, nonrigid, bind_matrices)
+        posed = dual_quaternion_skinning(*shared, *args)
+        return posed.expand(batch + posed.shape[-2:])
     if indices is None:
         indices = torch.arange(joints, device=weights.device).expand(weights.shape[-2:])
     indices = indices.long()

@@ -21,7 +21,13 @@ import torch
 
 from .. import _kernels, _precision
 from .._chunks import run_in_pose_chunks
-from .._utils import check_float, check_same_float, check_shape
+from .._utils import (
+    broadcast_shapes,
+    check_float,
+    check_same_float,
+    check_shape,
+    drop_broadcast_dims,
+)
 from ..errors import ShapeError, WeightsError
 from ._sparse import row_sparse_matmul
 from .weights import check_skinning_inputs, check_weights
@@ -204,6 +210,11 @@ def linear_blend_skinning(
     if _precision.needs_upcast(verts, weights, transforms):  # float16/bfloat16: float32 inside
         return _precision.run_upcast(linear_blend_skinning, verts, weights, transforms, indices)
     joints = check_skinning_inputs(verts, weights, transforms, indices)
+    shared = drop_broadcast_dims(verts, 2), drop_broadcast_dims(weights, 2)
+    if shared[0].dim() < verts.dim() or shared[1].dim() < weights.dim():  # one rest for all poses
+        batch = broadcast_shapes(verts.shape[:-2], weights.shape[:-2], transforms.shape[:-3])
+        posed = linear_blend_skinning(*shared, transforms, indices)
+        return posed.expand(batch + posed.shape[-2:])
     if verts.dim() != 2 or weights.dim() != 2:
         return apply_affine(blend_transforms(weights, transforms, indices), verts)
     if indices is not None:

@@ -68,7 +68,8 @@ from .dqs import (
     _pivot_joints,
     _running_signs,
 )
-from .lbs import apply_affine, blend_transforms
+from .lbs import blend_transforms
+from .multilinear import animation_space_skinning
 from .weights import check_weights
 
 __all__ = [
@@ -553,46 +554,38 @@ def _jacobian_normals(jacobian: torch.Tensor, normals: torch.Tensor) -> torch.Te
     return _normalize(_cross(_matvec(jacobian, t1), _matvec(jacobian, t2)))
 
 
-def _blend_gradients(
-    gradients: torch.Tensor, transforms: torch.Tensor, indices: torch.Tensor | None
-) -> torch.Tensor:
-    """``sum_j g_jc T_j`` per gradient component ``c``: ``(..., V, 3 c, 3, 4)``."""
-    flat = transforms[..., :3, :].flatten(-2)  # (..., J, 12)
-    if indices is None:
-        blended = torch.einsum("...vjc,...jk->...vck", gradients, flat)
-    else:
-        gathered = flat[..., indices.long(), :]  # (..., V, S, 12)
-        blended = torch.einsum("...vsc,...vsk->...vck", gradients, gathered)
-    return blended.unflatten(-1, (3, 4))
-
-
-def _lbs_parts(
-    verts: torch.Tensor,
+def _lbs_pushforward(
+    verts: torch.Tensor | None,
     weights: torch.Tensor,
-    gradients: torch.Tensor,
+    gradients: torch.Tensor | None,
     transforms: torch.Tensor,
     indices: torch.Tensor | None,
-    edge_terms: torch.Tensor | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """``J0 = M`` and ``D = sum_j (T_j vbar - v') g_j^T + sum_j A_j S_j``, each ``(..., V, 3, 3)``.
+    edge_terms: torch.Tensor | None,
+    tangent: torch.Tensor,
+) -> torch.Tensor:
+    """``J t`` of LBS, ``J = M + sum_j (T_j vbar - v') g_j^T + sum_j A_j S_j``: ``(..., V, 3)``.
 
-    ``sum_j T_j g_jc`` is the blend of the transforms with the gradient components as weights,
-    so no per-influence point is formed; ``S_j`` are the edge terms (left out when ``None``).
+    ``J t = sum_j T_j h_j`` with the 4-vectors ``h_j = [w_j t + S_j t + c_j v; c_j]``, ``c_j = g_j
+    . t - (sum_k g_k . t) w_j``, so it is Animation Space skinning of rest data: for unbatched
+    rest data one sparse product over the transforms, and no per-influence matrix is formed.
+    Without gradients (and edge terms) it is ``M t``, for the classical normals.
     """
-    blended = blend_transforms(weights, transforms, indices)  # (..., V, 3, 4)
-    posed = apply_affine(blended, verts)
-    moved = apply_affine(_blend_gradients(gradients, transforms, indices), verts.unsqueeze(-2))
-    columns = moved - posed.unsqueeze(-2) * gradients.sum(-2).unsqueeze(-1)  # (..., V, 3 c, 3)
-    d = columns.transpose(-1, -2)
+    linear = weights.unsqueeze(-1) * tangent.unsqueeze(-2)  # (..., V, S, 3)
     if edge_terms is not None:
-        linear = transforms[..., :3, :3]
-        if indices is None:
-            d = d + torch.einsum("...jab,...vjbc->...vac", linear, edge_terms)
-        else:
-            d = d + torch.einsum(
-                "...vsab,...vsbc->...vac", linear[..., indices.long(), :, :], edge_terms
-            )
-    return blended[..., :3], d
+        linear = linear + _matvec(edge_terms, tangent.unsqueeze(-2))
+    batch = linear.shape[:-3]
+    if gradients is None:
+        factor = torch.zeros_like(linear[..., :1])
+    else:
+        while verts.dim() > 2 and verts.stride(0) == 0:  # an expanded view: one rest for all
+            verts = verts[0]
+        batch = broadcast_shapes(batch, verts.shape[:-2])
+        along = (gradients * tangent.unsqueeze(-2)).sum(-1)  # (..., V, S): g_j . t
+        factor = (along - along.sum(-1, keepdim=True) * weights).unsqueeze(-1)  # c_j
+        linear = linear + factor * verts.unsqueeze(-2)
+    params = torch.cat([linear, factor.expand(linear.shape[:-1] + (1,))], dim=-1)
+    out = animation_space_skinning(params, transforms, indices)
+    return out.expand(broadcast_shapes(batch, out.shape[:-2]) + out.shape[-2:])
 
 
 def _check_surface(
@@ -636,8 +629,9 @@ def lbs_classic_normals(
         ``(..., V, 3)`` unit normals.
     """
     _check_surface(None, normals, weights, None, transforms)
-    linear = blend_transforms(weights, transforms, indices)[..., :3]
-    return _normalize(_matvec(cofactor(linear), normals))
+    args = (None, weights, None, transforms, indices, None)
+    pushed = [_lbs_pushforward(*args, tangent) for tangent in tangent_frame(normals)]
+    return _normalize(_cross(*pushed))  # (M t1) x (M t2) = cof(M) n
 
 
 def lbs_correct_normals(
@@ -667,8 +661,9 @@ def lbs_correct_normals(
         ``(..., V, 3)`` unit normals.
     """
     _check_surface(verts, normals, weights, gradients, transforms, edge_terms)
-    j0, d = _lbs_parts(verts, weights, gradients, transforms, indices, edge_terms)
-    return _jacobian_normals(j0 + d, normals)
+    args = (verts, weights, gradients, transforms, indices, edge_terms)
+    pushed = [_lbs_pushforward(*args, tangent) for tangent in tangent_frame(normals)]
+    return _normalize(_cross(*pushed))
 
 
 # --------------------------------------------------------------------------- DQS
@@ -920,9 +915,10 @@ def dqs_correct_normals(
     return _jacobian_normals(j0 + d, normals)
 
 
-def _mix_factor(mix: torch.Tensor | float, like: torch.Tensor) -> torch.Tensor:
+def _mix_factor(mix: torch.Tensor | float, like: torch.Tensor, dims: int = 2) -> torch.Tensor:
+    """``mix`` (a float or ``(..., V)``) with ``dims`` trailing dims, to scale ``like``."""
     mix = torch.as_tensor(mix, dtype=like.dtype, device=like.device)
-    return mix[..., None, None] if mix.dim() > 0 else mix
+    return mix[(..., *([None] * dims))] if mix.dim() > 0 else mix
 
 
 def blended_classic_normals(
@@ -995,12 +991,16 @@ def blended_correct_normals(
         ``(..., V, 3)`` unit normals.
     """
     _check_surface(verts, normals, weights, gradients, transforms, edge_terms)
-    j_lbs, d_lbs = _lbs_parts(verts, weights, gradients, transforms, indices, edge_terms)
     j_dqs, d_dqs = _dqs_parts(
         verts, weights, gradients, transforms, indices, pivot, nonrigid, bind_matrices, edge_terms
     )
-    lbs, dqs = j_lbs + d_lbs, j_dqs + d_dqs
-    return _jacobian_normals(lbs + _mix_factor(mix, lbs) * (dqs - lbs), normals)
+    args = (verts, weights, gradients, transforms, indices, edge_terms)
+    pushed = []
+    for tangent in tangent_frame(normals):
+        lbs = _lbs_pushforward(*args, tangent)
+        dqs = _matvec(j_dqs + d_dqs, tangent)
+        pushed.append(lbs + _mix_factor(mix, lbs, 1) * (dqs - lbs))
+    return _normalize(_cross(*pushed))
 
 
 # --------------------------------------------------------------------------- exact
@@ -1049,6 +1049,7 @@ def exact_normals(
     if edge_terms is not None:
         check_shape("edge_terms", edge_terms, weights.shape + (3, 3))
         check_same_float(verts=verts, edge_terms=edge_terms)
+    verts = verts.contiguous()  # forward-mode duals of an expanded view would share memory
     t1, t2 = tangent_frame(normals)
     pushed = []
     posed = None
@@ -1088,7 +1089,7 @@ def _mixed_pushforward(
 
     ``sum_c`` of the mixed derivative along position axis ``c`` and weight direction ``y_c``.
     """
-    verts, weights = verts.contiguous(), weights.contiguous()  # nested duals need own memory
+    weights = weights.contiguous()  # nested duals need their own memory
     total = torch.zeros(())
     no_weights = torch.zeros(weights.shape, dtype=weights.dtype, device=weights.device)
     for c in range(3):
