@@ -548,12 +548,6 @@ def skinned_surface(
 # --------------------------------------------------------------------------- Jacobian parts
 
 
-def _jacobian_normals(jacobian: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
-    """``(J t1) x (J t2) / |.|`` for surface Jacobians ``(..., V, 3, 3)``."""
-    t1, t2 = tangent_frame(normals)
-    return _normalize(_cross(_matvec(jacobian, t1), _matvec(jacobian, t2)))
-
-
 def _lbs_pushforward(
     verts: torch.Tensor | None,
     weights: torch.Tensor,
@@ -717,7 +711,38 @@ def _rotate(real: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     return x + 2.0 * cross(d, cross(d, x) + a * x) / norm2
 
 
-def _dqs_parts(
+def _dual_position_terms(b0: torch.Tensor, be: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``p = d0 x (d0 x v + a0 v + de) + a0 de - ae d0``: DQS is ``v' = v + 2 p / |b0|^2``.
+
+    Linear in ``(be, v)`` together for a fixed real part ``b0 = (a0, d0)``; ``be = (ae, de)``.
+    """
+    a0, d0, ae, de = b0[..., :1], b0[..., 1:], be[..., :1], be[..., 1:]
+    return _cross(d0, _cross(d0, v) + a0 * v + de) + a0 * de - ae * d0
+
+
+def _dual_position_along_real(
+    b0: torch.Tensor, q: torch.Tensor, be: torch.Tensor, v: torch.Tensor
+) -> torch.Tensor:
+    """The derivative of :func:`_dual_position_terms` along ``q`` in the real part ``b0``."""
+    a0, d0, qa, qd = b0[..., :1], b0[..., 1:], q[..., :1], q[..., 1:]
+    ae, de = be[..., :1], be[..., 1:]
+    return (
+        _cross(qd, _cross(d0, v) + a0 * v + de)
+        + _cross(d0, _cross(qd, v) + qa * v)
+        + qa * de
+        - ae * qd
+    )
+
+
+def _axial(matrix: torch.Tensor) -> torch.Tensor:
+    """``eps_ilm C_lm`` of ``(..., 3, 3)``: ``sum_k a_k x b_k`` for ``C = sum_k a_k b_k^T``."""
+    c = matrix
+    return torch.stack(
+        [c[..., 1, 2] - c[..., 2, 1], c[..., 2, 0] - c[..., 0, 2], c[..., 0, 1] - c[..., 1, 0]], -1
+    )
+
+
+def _dqs_pushforward(
     verts: torch.Tensor,
     weights: torch.Tensor,
     gradients: torch.Tensor,
@@ -726,11 +751,23 @@ def _dqs_parts(
     pivot: str,
     nonrigid: str,
     bind_matrices: torch.Tensor | None,
-    edge_terms: torch.Tensor | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """``J0 = d v'/d v`` (weights fixed) and ``D = sum_j u_j g_j^T + (d u_j / d v) S_j`` of DQS.
+    edge_terms: torch.Tensor | None,
+    tangents: tuple[torch.Tensor, ...],
+) -> list[torch.Tensor]:
+    """``J t = J0 t + sum_j u_j (g_j . t) + sum_j (d u_j / d v) S_j t`` of DQS per tangent.
 
-    ``u_j = d v'/d w_j``; the edge terms ``S_j`` are left out when ``None``.
+    DQS is ``v' = v + 2 p(b0, be, v) / N`` (:func:`_dual_position_terms`, ``N = |b0|^2``) with
+    ``b0 = sum_j w_j s_j q_j`` and ``be = H [v; 1]``, ``H = sum_j w_j s_j G_j``. Everything is
+    linear in each bone's ``(q_j, G_j)``, so the influences are blended first:
+
+    - ``J0 t = t + 2 p(b0; H t, t) / N`` (moving ``v`` moves ``be`` by ``H t``);
+    - ``sum_j u_j c_j`` is the derivative along the blend ``(sum_j c_j s_j q_j, sum_j c_j s_j
+      G_j [v; 1])`` with ``c_j = g_j . t``: ``2 (p_q + p(b0; e, 0)) / N - 4 (b0 . q) p / N^2``;
+    - the edge terms, with ``y_j = S_j t`` and ``M y = d0 x y + a0 y + Hd y``: ``2 m / N - 2
+      M_p(z) / N^2``, ``m = sum_j [qd_j x M y_j + d0 x (qd_j x y_j + qa_j y_j) + qa_j Hd y_j -
+      (Ha . y_j) qd_j + (d0 x + a0) Gd_j y_j - (Ga_j . y_j) d0]``, ``z = sum_j 2 (a0 qa_j +
+      d0 . qd_j) y_j``, ``M_p(z) = d0 x M z + a0 Hd z - (Ha . z) d0``, from the sums ``sum_j
+      qd_j y_j^T``, ``sum_j qa_j y_j`` and ``sum_j G_j y_j``: no per-influence matrix.
     """
     if nonrigid != "blender":
         raise TorchskinError(
@@ -739,105 +776,59 @@ def _dqs_parts(
         )
     b0, sq, _, sg = _dqs_blend(weights, transforms, indices, pivot, nonrigid, bind_matrices, True)
     homogeneous = torch.cat([verts, torch.ones_like(verts[..., :1])], dim=-1)
-    se = _matvec(sg, homogeneous.unsqueeze(-2))  # (..., V, S, 4) signed dual part of each bone
-    w = weights.unsqueeze(-1)
-    be = (w * se).sum(-2)  # (..., V, 4)
-    h = (w.unsqueeze(-1) * sg[..., :3]).sum(-3)  # (..., V, 4, 3): d be / d v
+    blended = (weights[..., None, None] * sg).sum(-3)  # (..., V, 4, 4): H
+    be = _matvec(blended, homogeneous)
+    h = blended[..., :3]  # (..., V, 4, 3): d be / d v
+    ha, hd = h[..., 0, :], h[..., 1:, :]
     a0, d0 = b0[..., :1], b0[..., 1:]
-    ae, de = be[..., :1], be[..., 1:]
     norm2 = (b0 * b0).sum(-1, keepdim=True).clamp_min(eps_for(b0.dtype))
-    cross = _cross
-    # J0 = R + (2/N) ([d0]x Hd + a0 Hd - d0 Ha^T), built column by column.
-    eye = torch.eye(3, dtype=verts.dtype, device=verts.device)
-    columns = []
-    for c in range(3):
-        rotated = _rotate(b0, eye[c].expand(b0.shape[:-1] + (3,)))
-        hd, ha = h[..., 1:, c], h[..., :1, c]
-        columns.append(rotated + (2.0 / norm2) * (cross(d0, hd) + a0 * hd - ha * d0))
-    j0 = torch.stack(columns, dim=-1)
-    # u_j: derivative of the closed form along db = (sq_j, se_j).
-    v = verts.unsqueeze(-2)
-    x = cross(d0, verts) + a0 * verts + de
-    p = cross(d0, x) + a0 * de - ae * d0
-    da0, dd0 = sq[..., :1], sq[..., 1:]
-    dae, dde = se[..., :1], se[..., 1:]
-    d0s, a0s, des, aes = d0.unsqueeze(-2), a0.unsqueeze(-2), de.unsqueeze(-2), ae.unsqueeze(-2)
-    dp = (
-        cross(dd0, x.unsqueeze(-2).expand(dd0.shape))
-        + cross(d0s.expand(dd0.shape), cross(dd0, v.expand(dd0.shape)) + da0 * v + dde)
-        + da0 * des
-        + a0s * dde
-        - dae * d0s
-        - aes * dd0
-    )
-    dn = 2.0 * (a0s * da0 + (d0s * dd0).sum(-1, keepdim=True))
-    n2 = norm2.unsqueeze(-2)
-    u = (2.0 / n2) * dp - (2.0 * dn / (n2 * n2)) * p.unsqueeze(-2)  # (..., V, S, 3)
-    d = (u.unsqueeze(-1) * gradients.unsqueeze(-2)).sum(-3)  # (..., V, 3, 3)
-    if edge_terms is not None:
-        d = d + _dqs_edge_term(b0, norm2, h, sq, sg, edge_terms)
-    return j0, d
+    p = _dual_position_terms(b0, be, verts)
 
+    def moved(y: torch.Tensor) -> torch.Tensor:  # M y
+        return _cross(d0, y) + a0 * y + _matvec(hd, y)
 
-def _levi_civita(like: torch.Tensor) -> torch.Tensor:
-    """``(3, 3, 3)`` the permutation symbol ``eps_ilm`` in ``like``'s dtype and device."""
-    eps = torch.zeros((3, 3, 3), dtype=like.dtype, device=like.device)
-    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
-        eps[i, j, k], eps[i, k, j] = 1.0, -1.0
-    return eps
+    pushed = []
+    for t in tangents:
+        t = t.expand(verts.shape)
+        out = t + (2.0 / norm2) * _dual_position_terms(b0, _matvec(h, t), t)
+        along = (gradients * t.unsqueeze(-2)).sum(-1).unsqueeze(-1)  # (..., V, S, 1): g_j . t
+        dq = (along * sq).sum(-2)
+        de = _matvec((along.unsqueeze(-1) * sg).sum(-3), homogeneous)
+        dn = 2.0 * (b0 * dq).sum(-1, keepdim=True)
+        inner = _dual_position_along_real(b0, dq, be, verts) + _dual_position_terms(
+            b0, de, torch.zeros_like(verts)
+        )
+        out = out + (2.0 / norm2) * inner - (2.0 * dn / (norm2 * norm2)) * p
+        if edge_terms is not None:
+            y = _matvec(edge_terms, t.unsqueeze(-2))  # (..., V, S, 3): S_j t
+            outer = (sq[..., 1:].unsqueeze(-1) * y.unsqueeze(-2)).sum(-3)  # sum_j qd_j y_j^T
+            qa_y = (sq[..., :1] * y).sum(-2)  # sum_j qa_j y_j
+            g_y = (sg[..., :3] * y.unsqueeze(-2)).sum(-1).sum(-2)  # (..., V, 4): sum_j G_j y_j
+            ga, gd = g_y[..., :1], g_y[..., 1:]
+            matrix = _skew(d0) + a0.unsqueeze(-1) * torch.eye(3, dtype=t.dtype, device=t.device)
+            through = outer @ (matrix + hd).transpose(-1, -2)  # sum_j qd_j (M y_j)^T
+            mixed = (
+                _axial(through)
+                + _cross(d0, _axial(outer) + qa_y)
+                + _matvec(hd, qa_y)
+                - _matvec(outer, ha)
+                + _cross(d0, gd)
+                + a0 * gd
+                - ga * d0
+            )
+            z = 2.0 * (a0 * qa_y + _matvec(outer.transpose(-1, -2), d0))
+            m_p = _cross(d0, moved(z)) + a0 * _matvec(hd, z) - (ha * z).sum(-1, keepdim=True) * d0
+            out = out + (2.0 / norm2) * mixed - (2.0 / (norm2 * norm2)) * m_p
+        pushed.append(out)
+    return pushed
 
 
 def _skew(v: torch.Tensor) -> torch.Tensor:
     """``[v]x``, ``(..., 3) -> (..., 3, 3)``."""
-    return torch.einsum("ilm,...l->...im", _levi_civita(v), v)
-
-
-def _dqs_edge_term(
-    b0: torch.Tensor,
-    norm2: torch.Tensor,
-    h: torch.Tensor,
-    sq: torch.Tensor,
-    sg: torch.Tensor,
-    edge_terms: torch.Tensor,
-) -> torch.Tensor:
-    """``sum_j (d u_j / d v) S_j``, ``(..., V, 3, 3)``, in closed form.
-
-    DQS is ``v' = v + 2 p(b0, be, v) / N`` (``N = |b0|^2``) with ``p = d0 x (d0 x v + a0 v + de)
-    + a0 de - ae d0``, linear in ``(be, v)``. Moving ``v`` by ``y`` (so ``be`` by ``H y``) and
-    bone ``j``'s weight (``b0`` by ``q_j``, ``be`` by ``G_j [v; 1]``, ``H y`` by ``G_j y``) gives
-    the mixed derivative ``2 p_mixed / N - 2 N'_j p_y / N^2`` with ``p_y = M_p y`` and ``p_mixed
-    = qd_j x M_in y + d0 x (qd_j x y + qa_j y) + qa_j Hd y - (Ha . y) qd_j + (d0 x + a0) Gd_j y
-    - (Ga_j . y) d0``, ``M_in y = d0 x y + a0 y + Hd y``. Every term is linear in ``y = S_j``
-    and in bone ``j``'s quaternion parts, so the influences are summed first, into ``sum_j qd_j
-    (x) S_j``, ``sum_j qa_j S_j`` and ``sum_j G_j S_j``, and no per-influence 3x3 is formed.
-    """
-    eps = _levi_civita(b0)
-    a0, d0 = b0[..., :1, None], b0[..., 1:]  # (..., V, 1, 1), (..., V, 3)
-    ha, hd = h[..., 0, :], h[..., 1:, :]  # (..., V, 3), (..., V, 3, 3)
-    eye = torch.eye(3, dtype=b0.dtype, device=b0.device)
-    d0x = _skew(d0)
-    m_in = d0x + a0 * eye + hd  # y -> d0 x y + a0 y + Hd y
-    m_p = d0x @ m_in + a0 * hd - d0.unsqueeze(-1) * ha.unsqueeze(-2)  # y -> p(y)
-    # Per-vertex sums over the influences of their quaternion parts times S_j.
-    q_d = torch.einsum("...vkl,...vknj->...vlnj", sq[..., 1:], edge_terms)  # (..., V, 3, 3, 3)
-    q_a = torch.einsum("...vk,...vknj->...vnj", sq[..., 0], edge_terms)  # (..., V, 3, 3)
-    gs = torch.einsum("...vkan,...vknj->...vaj", sg[..., :3], edge_terms)  # (..., V, 4, 3)
-    gs_a, gs_d = gs[..., 0, :], gs[..., 1:, :]
-    cross_in = torch.einsum("ilm,...mn,...lnj->...ij", eps, m_in, q_d)  # sum_j [qd_j]x M_in S_j
-    cross_q = torch.einsum("ilm,...lmj->...ij", eps, q_d)  # sum_j [qd_j]x S_j
-    ha_q = torch.einsum("...n,...inj->...ij", ha, q_d)  # sum_j qd_j (Ha . S_j)
-    mixed = (
-        cross_in
-        + d0x @ (cross_q + q_a)
-        + hd @ q_a
-        - ha_q
-        + d0x @ gs_d
-        + a0 * gs_d
-        - d0.unsqueeze(-1) * gs_a.unsqueeze(-2)
-    )
-    dn = 2.0 * (a0 * q_a + torch.einsum("...l,...lnj->...nj", d0, q_d))  # sum_j N'_j S_j
-    n = norm2[..., None]
-    return (2.0 / n) * mixed - (2.0 / (n * n)) * (m_p @ dn)
+    zero = torch.zeros_like(v[..., 0])
+    x, y, z = v.unbind(-1)
+    rows = [torch.stack(r, -1) for r in ((zero, -z, y), (z, zero, -x), (-y, x, zero))]
+    return torch.stack(rows, -2)
 
 
 def dqs_classic_normals(
@@ -909,10 +900,9 @@ def dqs_correct_normals(
         TorchskinError: for ``nonrigid="two_phase"`` or unknown option names.
     """
     _check_surface(verts, normals, weights, gradients, transforms, edge_terms)
-    j0, d = _dqs_parts(
-        verts, weights, gradients, transforms, indices, pivot, nonrigid, bind_matrices, edge_terms
-    )
-    return _jacobian_normals(j0 + d, normals)
+    options = (pivot, nonrigid, bind_matrices, edge_terms, tangent_frame(normals))
+    pushed = _dqs_pushforward(verts, weights, gradients, transforms, indices, *options)
+    return _normalize(_cross(*pushed))
 
 
 def _mix_factor(mix: torch.Tensor | float, like: torch.Tensor, dims: int = 2) -> torch.Tensor:
@@ -991,15 +981,14 @@ def blended_correct_normals(
         ``(..., V, 3)`` unit normals.
     """
     _check_surface(verts, normals, weights, gradients, transforms, edge_terms)
-    j_dqs, d_dqs = _dqs_parts(
-        verts, weights, gradients, transforms, indices, pivot, nonrigid, bind_matrices, edge_terms
-    )
+    tangents = tangent_frame(normals)
+    options = (pivot, nonrigid, bind_matrices, edge_terms, tangents)
+    dqs = _dqs_pushforward(verts, weights, gradients, transforms, indices, *options)
     args = (verts, weights, gradients, transforms, indices, edge_terms)
     pushed = []
-    for tangent in tangent_frame(normals):
-        lbs = _lbs_pushforward(*args, tangent)
-        dqs = _matvec(j_dqs + d_dqs, tangent)
-        pushed.append(lbs + _mix_factor(mix, lbs, 1) * (dqs - lbs))
+    for tangent, dqs_t in zip(tangents, dqs, strict=True):
+        lbs_t = _lbs_pushforward(*args, tangent)
+        pushed.append(lbs_t + _mix_factor(mix, lbs_t, 1) * (dqs_t - lbs_t))
     return _normalize(_cross(*pushed))
 
 
