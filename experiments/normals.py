@@ -228,11 +228,12 @@ def character_case(path: Path, frames: int, file_normals: bool = False):  # noqa
         return None
     clip = character.clips[0]
     keys = torch.as_tensor(clip.key_times, dtype=torch.float64)
-    if keys.numel() > frames:  # evenly spaced, leaving out the ends (often the rest pose)
+    if keys.numel() > frames:  # evenly spaced keys, leaving out the ends (often the rest pose)
         pick = torch.linspace(0, keys.numel() - 1, frames + 2)[1:-1].round().long()
-    else:
-        pick = torch.arange(keys.numel())
-    times = keys[pick]
+        times = keys[pick]
+    else:  # few keys: evenly spaced times between them (interpolated poses)
+        times = torch.linspace(float(keys[0]), float(keys[-1]), frames + 2, dtype=torch.float64)
+        times = times[1:-1]
     transforms = character.skinning_transforms(clip, times, dtype=torch.float64)
     rest = character.rest_vertices_at(clip, times).double()
     index_map = character_welding(character)
