@@ -183,7 +183,8 @@ def linear_blend_skinning(
     stacked transforms (``4J x 3B``): dense for dense weights, sparse CSR for top-k weights. On
     CPU, top-k weights take the fused kernel of :mod:`torchskin._kernels` instead (same result
     to round-off, its own backward) where it is available.
-    Batched rest data falls back to blending the matrices per vertex. All routes are
+    Batched rest data falls back to blending the matrices per vertex (a rest mesh expanded over
+    the poses, a stride-0 view, takes the unbatched routes). All routes are
     differentiable; the sparse route's backward is single-order (no double backward).
 
     Args:

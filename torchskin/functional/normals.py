@@ -57,7 +57,14 @@ from typing import NamedTuple
 import torch
 
 from .. import _kernels
-from .._utils import broadcast_shapes, check_float, check_same_float, check_shape, eps_for
+from .._utils import (
+    broadcast_shapes,
+    check_float,
+    check_same_float,
+    check_shape,
+    drop_broadcast_dims,
+    eps_for,
+)
 from ..errors import ShapeError, TorchskinError
 from .dqs import (
     NONRIGID_RULES,
@@ -571,8 +578,7 @@ def _lbs_pushforward(
     if gradients is None:
         factor = torch.zeros_like(linear[..., :1])
     else:
-        while verts.dim() > 2 and verts.stride(0) == 0:  # an expanded view: one rest for all
-            verts = verts[0]
+        verts = drop_broadcast_dims(verts, 2)  # an expanded view: one rest for all poses
         batch = broadcast_shapes(batch, verts.shape[:-2])
         along = (gradients * tangent.unsqueeze(-2)).sum(-1)  # (..., V, S): g_j . t
         factor = (along - along.sum(-1, keepdim=True) * weights).unsqueeze(-1)  # c_j
@@ -783,10 +789,9 @@ def _dqs_pushforward(
     a0, d0 = b0[..., :1], b0[..., 1:]
     norm2 = (b0 * b0).sum(-1, keepdim=True).clamp_min(eps_for(b0.dtype))
     p = _dual_position_terms(b0, be, verts)
-
-    def moved(y: torch.Tensor) -> torch.Tensor:  # M y
-        return _cross(d0, y) + a0 * y + _matvec(hd, y)
-
+    if edge_terms is not None:  # M y = d0 x y + a0 y + Hd y
+        eye = torch.eye(3, dtype=b0.dtype, device=b0.device)
+        m_in = _skew(d0) + a0.unsqueeze(-1) * eye + hd
     pushed = []
     for t in tangents:
         t = t.expand(verts.shape)
@@ -805,8 +810,7 @@ def _dqs_pushforward(
             qa_y = (sq[..., :1] * y).sum(-2)  # sum_j qa_j y_j
             g_y = (sg[..., :3] * y.unsqueeze(-2)).sum(-1).sum(-2)  # (..., V, 4): sum_j G_j y_j
             ga, gd = g_y[..., :1], g_y[..., 1:]
-            matrix = _skew(d0) + a0.unsqueeze(-1) * torch.eye(3, dtype=t.dtype, device=t.device)
-            through = outer @ (matrix + hd).transpose(-1, -2)  # sum_j qd_j (M y_j)^T
+            through = outer @ m_in.transpose(-1, -2)  # sum_j qd_j (M y_j)^T
             mixed = (
                 _axial(through)
                 + _cross(d0, _axial(outer) + qa_y)
@@ -817,7 +821,8 @@ def _dqs_pushforward(
                 - ga * d0
             )
             z = 2.0 * (a0 * qa_y + _matvec(outer.transpose(-1, -2), d0))
-            m_p = _cross(d0, moved(z)) + a0 * _matvec(hd, z) - (ha * z).sum(-1, keepdim=True) * d0
+            m_p = _cross(d0, _matvec(m_in, z)) + a0 * _matvec(hd, z)
+            m_p = m_p - (ha * z).sum(-1, keepdim=True) * d0
             out = out + (2.0 / norm2) * mixed - (2.0 / (norm2 * norm2)) * m_p
         pushed.append(out)
     return pushed
@@ -1079,7 +1084,7 @@ def _mixed_pushforward(
     ``sum_c`` of the mixed derivative along position axis ``c`` and weight direction ``y_c``.
     """
     weights = weights.contiguous()  # nested duals need their own memory
-    total = torch.zeros(())
+    total = torch.zeros((), dtype=verts.dtype, device=verts.device)
     no_weights = torch.zeros(weights.shape, dtype=weights.dtype, device=weights.device)
     for c in range(3):
         axis = torch.zeros(verts.shape, dtype=verts.dtype, device=verts.device)
