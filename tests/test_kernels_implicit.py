@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 
 import pytest
@@ -9,10 +10,11 @@ import torch
 
 from torchskin import _kernels
 from torchskin.functional.lbs import linear_blend_skinning
+from torchskin.implicit.bounds import field_lipschitz, field_rounding
 from torchskin.implicit.compose import compose_tree
 from torchskin.implicit.fields import fit_skinning_field
 from torchskin.implicit.fused import FusedField, fused_field
-from torchskin.implicit.mesh_ops import smooth_contacts
+from torchskin.implicit.mesh_ops import smooth_contacts, vertex_normals
 from torchskin.implicit.methods import implicit_rig, implicit_skinning
 from torchskin.implicit.projection import CONTACT, OUTSIDE, project_to_iso
 
@@ -155,6 +157,89 @@ def test_fused_projection_float32_is_float32_round_off(rig) -> None:  # noqa: AN
     assert float((v1 - v2).norm(dim=-1).max()) < 1e-4 * BONES  # iterated float32 round-off
     (v64, _), _ = _both(rig)
     assert float((v1.double() - v64).norm(dim=-1).median()) < 1e-5
+
+
+def _scaled(transforms: torch.Tensor) -> torch.Tensor:
+    """Each bone after the first also stretched along its own x by 1.3 and shrunk in y by 0.8
+    about its joint: non-rigid frames, whose inverse lengthens the Lipschitz bounds."""
+    out = transforms.clone()
+    for j in range(1, out.shape[1]):
+        stretch = torch.eye(4, dtype=out.dtype)
+        stretch[0, 0], stretch[1, 1] = 1.3, 0.8
+        stretch[0, 3] = -0.3 * j  # about x = j
+        out[:, j] = out[:, j] @ stretch
+    return out
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("pose", ["bent", "scaled", "grids"])
+def test_lipschitz_bounds_change_nothing(rig, dtype, pose) -> None:  # noqa: ANN001
+    """The loop skips fields by their Lipschitz bounds; visiting every field gives the same
+    vertices, statuses, residuals and iteration counts, bit for bit."""
+    rig_, weights, indices = rig
+    field = rig_.field
+    transforms = _bend(POSES, dtype)
+    if pose == "scaled":
+        transforms = _scaled(transforms)
+    if pose == "grids":
+        field = copy.deepcopy(field)
+        field.build_grids(12, fields=[1, 2])
+    base = linear_blend_skinning(rig_.rest.to(dtype), weights.to(dtype), transforms, indices)
+    start = base[:, rig_.first]
+    fused = fused_field(field, start, transforms)
+    results = []
+    for bounds in (True, False):
+        fused.bounds = bounds
+        results.append(
+            project_to_iso(
+                fused,
+                start,
+                rig_.iso.to(dtype),
+                rig_.rings.to(dtype=dtype),
+                fallback=start,
+                normals=vertex_normals(start, rig_.faces),
+                max_step=rig_.max_step.to(dtype),
+            )  # fmt: skip
+        )
+    with_bounds, without = results
+    assert with_bounds.iterations == without.iterations > 3
+    for name in ("vertices", "status", "residual", "initial_residual", "band"):
+        assert torch.equal(getattr(with_bounds, name), getattr(without, name)), name
+
+
+def test_field_bounds_hold_for_every_field() -> None:
+    """|f_k(x) - f_k(y)| <= L_k |x - y| in the rest frame, over random pairs of nearby points
+    in each support capsule's box, for exact and gridded fields; the gradient norms the
+    PyTorch path reports stay below L_k for the exact ones; float32 values stay within the
+    rounding bound of the float64 ones."""
+    verts, faces, weights, indices, parents, joints = _tube(21, 12)
+    field = fit_skinning_field(verts, faces, weights, indices, parents, joints, seed=0)
+    gridded = copy.deepcopy(field)
+    gridded.build_grids(10)
+    bones = field.num_fields
+    identity = torch.eye(4, dtype=torch.float64).expand(1, bones, 4, 4)
+    g = torch.Generator().manual_seed(3)
+    points = torch.rand(1, 20000, 3, generator=g, dtype=torch.float64)
+    points = points * torch.tensor([bones + 2.0, 2.0, 2.0], dtype=torch.float64) - 1.0
+    nearby = points + 0.02 * torch.randn(points.shape, generator=g, dtype=torch.float64)
+    for each in (field, gridded):
+        bound = field_lipschitz(each)
+        assert bool((bound > 0).all()) and bool(torch.isfinite(bound).all())
+        with _kernels.use_kernels(False):
+            values, grads = each.bone_fields(points, identity)
+            others, _ = each.bone_fields(nearby, identity)
+        steps = (points - nearby).norm(dim=-1)[..., None]
+        assert bool((values > 0).any(1).all())  # every field is sampled inside its support
+        assert bool(((values - others).abs() <= bound * steps + 1e-12).all())
+        if each is field:
+            assert bool((grads.norm(dim=-1) <= bound).all())
+            # and the bound is not loose by much more than its margin
+            assert bool((grads.norm(dim=-1).amax(1)[0] * 4 > bound).all())
+        # float32 evaluations lie within half the rounding bound of the float64 ones
+        rounding = field_rounding(each, torch.float32)
+        single, _ = copy.deepcopy(each).float().bone_fields(points.float(), identity.float())
+        assert bool(((single.double() - values).abs() <= rounding / 2).all())
+        assert bool((field_rounding(each, torch.float64) < rounding * 1e-7).all())
 
 
 def test_fused_field_equals_composition_everywhere(rig) -> None:  # noqa: ANN001

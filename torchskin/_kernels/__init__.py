@@ -832,12 +832,14 @@ def implicit_project(
     max_step: torch.Tensor | None,
     rings,  # noqa: ANN001 - RestNeighbourhood or None
     rollback: int,
+    bounds: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, int]:
     """The iteration loop of :func:`torchskin.implicit.projection.project_to_iso` for a field of
     :func:`implicit_field`: ``(vertices (B, V, 3), status (B, V) int8, initial residual (B, V),
     last values (B, V), iterations run)``, the last values NaN where the returned position is not
     the one last evaluated. ``options`` are the checked projection options; ``rollback`` 0 (never),
-    1 (always), 2 (auto, with ``normals``). No autograd."""
+    1 (always), 2 (auto, with ``normals``); ``bounds`` False visits every field at every
+    evaluation (the same result, slower: for tests). No autograd."""
     dtype = vertices.dtype
     batch, count = vertices.shape[:2]
     v = vertices.contiguous().clone()
@@ -862,7 +864,8 @@ def implicit_project(
         dtype=torch.float64,
     )
     flags = torch.tensor(
-        [options["iterations"], int(bool(options["relax"])), rollback], dtype=torch.int64
+        [options["iterations"], int(bool(options["relax"])), rollback, int(bounds)],
+        dtype=torch.int64,
     )
     status = torch.empty((batch, count), dtype=torch.int8)
     initial = torch.empty((batch, count), dtype=dtype)

@@ -21,23 +21,28 @@
 #include <stdlib.h>
 #include <string.h>
 #include <math.h>
+#include <float.h>
 #include <omp.h>
 
 /* Per-field static parameters, (F, FIELD_PARAMS) in the points' dtype:
  *   0-2 segment start, 3-5 segment end, 6 R, 7 inner (a R), 8 outer (b R), 9-11 offset,
- *   12 scale, 13-15 grid box low, 16-18 grid box high (unit coordinates).
+ *   12 scale, 13-15 grid box low, 16-18 grid box high (unit coordinates), 19 a bound of
+ *   |grad f| in the rest frame, 20 one of the rounding error of two evaluations (bounds.py).
  * Per-pose posed data, (B, F, POSED_PARAMS): 0-8 A^-1 (row-major), 9-11 shift (y = A^-1 x -
  *   shift), 12-14 posed middle of the capsule, 15 squared reach of its bounding sphere (the
  *   PyTorch path's pre-filter; the lanes here run the exact capsule test on every bone). */
-#define FIELD_PARAMS 19
+#define FIELD_PARAMS 21
 #define POSED_PARAMS 16
+/* The most (vertex, field) bounds implicit_project keeps (256 MB of float32); beyond, none. */
+#define MAX_BOUNDS ((size_t)1 << 26)
 
 /* Options of the projection, doubles: step, tolerance, cos(contact angle), relax exponent,
  * min gradient, divergence, tiny. Flags, int64: iterations, relax (0/1), rollback (0 none,
- * 1 always, 2 auto with normals). */
+ * 1 always, 2 auto with normals), bounds (0/1: the Lipschitz bounds of implicit_body.h; the
+ * result is the same without, tests/test_kernels_implicit.py). */
 enum { OPT_STEP, OPT_TOLERANCE, OPT_COS_CONTACT, OPT_RELAX_EXPONENT, OPT_MIN_GRADIENT,
        OPT_DIVERGENCE, OPT_TINY, OPT_COUNT };
-enum { FLAG_ITERATIONS, FLAG_RELAX, FLAG_ROLLBACK, FLAG_COUNT };
+enum { FLAG_ITERATIONS, FLAG_RELAX, FLAG_ROLLBACK, FLAG_BOUNDS, FLAG_COUNT };
 /* Status codes (projection.py). */
 enum { CONVERGED = 0, CONTACT = 1, MAX_ITERATIONS = 2, OUTSIDE = 3, DIVERGED = 4 };
 
@@ -83,22 +88,26 @@ static inline void hrbf_lanes_avx512_f32(const float *s, int64_t N, const float 
 #endif
 
 #define REAL float
+#define BOUND_MARGIN (64 * FLT_EPSILON)
 #define SQRT sqrtf
 #define POW powf
 #define SFX(name) name##_f32
 #include "implicit_body.h"
 #undef REAL
+#undef BOUND_MARGIN
 #undef SQRT
 #undef POW
 #undef SFX
 #undef HRBF_LANES
 
 #define REAL double
+#define BOUND_MARGIN (64 * DBL_EPSILON)
 #define SQRT sqrt
 #define POW pow
 #define SFX(name) name##_f64
 #include "implicit_body.h"
 #undef REAL
+#undef BOUND_MARGIN
 #undef SQRT
 #undef POW
 #undef SFX

@@ -84,23 +84,201 @@ static inline SFX(Field) SFX(field_data)(int64_t F, int64_t N, int64_t n, const 
     return fd;
 }
 
-/* The composed field at up to POINT_BLOCK points of pose b at once, the points in SIMD lanes
- * (fields.py _pair_fields, _window, _segment_distance, compact_map; compose.py with every code
- * max). Bones are visited in index order; for each, the lanes inside its support capsule whose
- * window value exceeds their best value so far evaluate its HRBF or grid (a field's value is at
- * most its window value, so the others cannot win); a value wins where it is strictly larger, so
- * among equal maxima the lowest field index is kept, as torch's argmax. A lane whose point is
- * NaN, or whose evaluated value is NaN, returns NaN. x, y, z (n <= POINT_BLOCK, the rest
- * padding); value, gx, gy, gz out. */
-static void SFX(field_block)(const SFX(Field) *fd, int64_t b, int n, const REAL *px,
-                             const REAL *py, const REAL *pz, REAL *value, REAL *gx, REAL *gy,
-                             REAL *gz)
+/* Lipschitz bounds of the projection loop (implicit_project), per block of lanes. Between two
+ * evaluations at a vertex, field k cannot rise by more than L_k times the distance moved (L_k
+ * bounds |grad f_k|: bounds.py, field_lipschitz), so with path_i the distance vertex i has moved
+ * in all, bound[i, k] + L_k path_i is an upper bound of f_k at its current point: the value (or
+ * window value, or 0 outside the capsule) last seen there, minus L_k times the path then. A
+ * field whose bound cannot reach the lane's best value so far is skipped: a vertex converging
+ * near one bone evaluates that bone's HRBF and seldom another (on the 20-bone tube of the bench,
+ * 8.6 HRBFs per vertex evaluation before, 1.8 now, 2.8 with the lanes that ride along in a
+ * block). The result is the max over all fields, as without bounds, as long as each L_k bounds
+ * its field's gradient. */
+typedef struct {
+    const REAL *lipschitz;      /* (F,) L_k of this pose (world units) */
+    REAL *bound;                /* (V, F) */
+    const int32_t *row;         /* (POINT_BLOCK,) each lane's row of bound, vertex * F (padding
+                                 * 0; int32: V F <= MAX_BOUNDS, and one vector gathers them) */
+    const REAL *path;           /* (POINT_BLOCK,) path_i (0 for padding) */
+    const int32_t *lead;        /* (POINT_BLOCK,) the field that won at the previous evaluation,
+                                 * or -1 */
+} SFX(Bounds);
+
+/* One bone k at the lanes where cand_in: the capsule and window, then its HRBF (or grid) where it
+ * can still win; merged into best, arg (the winning field) and the gradient b*. With bounds,
+ * lanes whose bound cannot reach their best skip the bone, and the bounds are tightened. */
+static inline void SFX(visit_bone)(const SFX(Field) *fd, const SFX(Bounds) *bd, int64_t b,
+                                   int64_t k, int n, const REAL *x, const REAL *y, const REAL *z,
+                                   const REAL *centre, REAL spread, const int32_t *cand_in,
+                                   REAL *best, int32_t *arg, REAL *bx, REAL *by, REAL *bz,
+                                   int8_t *nan_)
 {
     enum { L = POINT_BLOCK };
     const REAL tiny = fd->tiny, htiny = fd->hrbf_tiny;
     const int64_t N = fd->N, nn = fd->n;
+    const REAL *P = fd->posed + (b * fd->F + k) * POSED_PARAMS;
+    const REAL *p = fd->params + k * FIELD_PARAMS;
+    REAL mx = centre[0] - P[12], my = centre[1] - P[13], mz = centre[2] - P[14];
+    REAL reach = spread + SQRT(P[15]);
+    if (mx * mx + my * my + mz * mz > reach * reach) return;  /* NaN: not skipped */
+    /* the lanes whose bound can reach their best (ties included: the margin covers round-off) */
+    REAL ub[L], lk = bd ? bd->lipschitz[k] : 0;
+    int32_t cand[L];
+    int any = 0;
+    if (bd) {
+        /* Local copies, and & rather than &&: through bd, or with a branch, GCC kept this
+         * loop scalar. */
+        const REAL *restrict column = bd->bound + k, *restrict path = bd->path;
+        const int32_t *restrict row = bd->row;
+        REAL best_[L];
+        for (int l = 0; l < L; ++l) best_[l] = best[l];
+#pragma omp simd reduction(| : any)
+        for (int l = 0; l < L; ++l) {
+            REAL moved = lk * path[l];
+            REAL u = column[row[l]] + moved;
+            int c = (cand_in[l] != 0) & (u + BOUND_MARGIN * (1 + moved) >= best_[l]);  /* NaN: 0 */
+            ub[l] = u;
+            cand[l] = c;
+            any |= c;
+        }
+    } else {
+        for (int l = 0; l < L; ++l) {
+            ub[l] = (REAL)INFINITY; cand[l] = cand_in[l];
+            any |= cand[l];
+        }
+    }
+    if (!any) return;
+    const REAL ax = p[3] - p[0], ay = p[4] - p[1], az = p[5] - p[2];
+    /* per-bone reciprocals: the lanes multiply (a division per lane costs 10x a product) */
+    const REAL inv_axis2 = 1 / (ax * ax + ay * ay + az * az), inv_span = 1 / (p[8] - p[7]);
+    const REAL inv_scale = 1 / p[12], inv_radius = 1 / p[6];
+    REAL qx[L], qy[L], qz[L], ux[L], uy[L], uz[L], wv[L], wd[L], dist_[L];
+    int32_t need[L], inside[L];
+    /* only REAL arrays in this loop: with the int8 masks in it GCC kept it scalar (1.1x) */
+#pragma omp simd
+    for (int l = 0; l < L; ++l) {
+        REAL yx = P[0] * x[l] + P[1] * y[l] + P[2] * z[l] - P[9];
+        REAL yy = P[3] * x[l] + P[4] * y[l] + P[5] * z[l] - P[10];
+        REAL yz = P[6] * x[l] + P[7] * y[l] + P[8] * z[l] - P[11];
+        REAL rel = (yx - p[0]) * ax + (yy - p[1]) * ay + (yz - p[2]) * az;
+        REAL t = rel * inv_axis2;
+        t = t < 0 ? 0 : (t > 1 ? 1 : t);
+        REAL dx = yx - (p[0] + t * ax), dy = yy - (p[1] + t * ay), dz = yz - (p[2] + t * az);
+        REAL dist = SQRT(dx * dx + dy * dy + dz * dz);
+        REAL inv_dist = 1 / (dist > tiny ? dist : tiny);
+        ux[l] = dx * inv_dist; uy[l] = dy * inv_dist; uz[l] = dz * inv_dist;
+        REAL u = (dist - p[7]) * inv_span;
+        u = u < 0 ? 0 : (u > 1 ? 1 : u);
+        wv[l] = 1 - u * u * u * (u * (6 * u - 15) + 10);
+        wd[l] = -30 * u * u * (1 - u) * (1 - u) * inv_span;
+        dist_[l] = dist;
+        qx[l] = (yx - p[9]) * inv_scale; qy[l] = (yy - p[10]) * inv_scale;
+        qz[l] = (yz - p[11]) * inv_scale;
+    }
+    any = 0;
+    for (int l = 0; l < L; ++l) {
+        inside[l] = dist_[l] < p[8];
+        /* inside, and able to win: a field's value is at most its window value */
+        need[l] = cand[l] && inside[l] && (wv[l] > best[l] || (wv[l] == best[l] && k < arg[l]));
+        any |= need[l];
+    }
+    /* Bounds pass through the exact values: an evaluated one is within p[20] (the rounding of
+     * two evaluations, bounds.py) of a later evaluation's, a window value or the 0 outside the
+     * capsule (exact) within half that. */
+    const REAL rounding = p[20];
+    if (bd)  /* what the window says of the lanes that skip the HRBF */
+        for (int l = 0; l < n; ++l)
+            if (cand[l] && !need[l]) {
+                REAL seen = (inside[l] ? wv[l] : 0) + rounding / 2;
+                seen = seen < ub[l] ? seen : ub[l];
+                bd->bound[bd->row[l] + k] = seen - lk * bd->path[l];
+            }
+    if (!any) return;
+    REAL h[L], hx[L], hy[L], hz[L];
+    if (fd->grid_index[k] >= 0) {
+        const REAL *table = fd->grids + fd->grid_index[k] * 4 * nn * nn * nn;
+#pragma omp simd
+        for (int l = 0; l < L; ++l) {
+            REAL q[3] = {qx[l], qy[l], qz[l]}, frac[3];
+            int64_t cell[3];
+            for (int c = 0; c < 3; ++c) {
+                REAL u = (q[c] - p[13 + c]) / (p[16 + c] - p[13 + c]);
+                u = (u < 0 ? 0 : (u > 1 ? 1 : u)) * (REAL)(nn - 1);
+                u = need[l] ? u : 0;              /* lanes not evaluated read node 0 */
+                int64_t i = (int64_t)u;
+                i = i > nn - 2 ? nn - 2 : i;
+                cell[c] = i;
+                frac[c] = u - (REAL)i;
+            }
+            const int64_t base = 4 * ((cell[0] * nn + cell[1]) * nn + cell[2]);
+            REAL o0 = 0, o1 = 0, o2 = 0, o3 = 0;
+            for (int corner = 0; corner < 8; ++corner) {
+                int c0 = (corner >> 2) & 1, c1 = (corner >> 1) & 1, c2 = corner & 1;
+                REAL w = (c0 ? frac[0] : 1 - frac[0]) * (c1 ? frac[1] : 1 - frac[1]);
+                w = w * (c2 ? frac[2] : 1 - frac[2]);
+                const REAL *node = table + base + 4 * ((c0 * nn + c1) * nn + c2);
+                o0 = o0 + w * node[0]; o1 = o1 + w * node[1];
+                o2 = o2 + w * node[2]; o3 = o3 + w * node[3];
+            }
+            h[l] = o0; hx[l] = o1; hy[l] = o2; hz[l] = o3;
+        }
+    } else {
+        const REAL *pl = fd->poly + 4 * k;
+        SFX(hrbf_lanes)(fd->soa + k * 8 * N, N, qx, qy, qz, htiny, h, hx, hy, hz);
+#pragma omp simd
+        for (int l = 0; l < L; ++l) {
+            h[l] += pl[0] + pl[1] * qx[l] + pl[2] * qy[l] + pl[3] * qz[l];
+            hx[l] += pl[1]; hy[l] += pl[2]; hz[l] += pl[3];
+        }
+    }
+    REAL val[L];
+#pragma omp simd
+    for (int l = 0; l < L; ++l) {
+        REAL xr = h[l] * p[12] * inv_radius;
+        xr = xr < -1 ? -1 : (xr > 1 ? 1 : xr);
+        REAL x2 = xr * xr;
+        REAL tv = xr * (x2 * (-(REAL)(3.0 / 16.0) * x2 + (REAL)(5.0 / 8.0)) - (REAL)(15.0 / 16.0))
+                  + (REAL)0.5;
+        REAL td = -(REAL)(15.0 / 16.0) * (1 - x2) * (1 - x2) * inv_radius;
+        REAL a = td * wv[l], e = tv * wd[l];
+        REAL g0 = a * hx[l] + e * ux[l], g1 = a * hy[l] + e * uy[l], g2 = a * hz[l] + e * uz[l];
+        REAL v = tv * wv[l];
+        val[l] = v;
+        int evaluated = need[l];
+        nan_[l] |= evaluated && v != v;
+        /* the larger value wins; among equal ones the lower field index, as torch's argmax */
+        int take = evaluated && (v > best[l] || (v == best[l] && k < arg[l]));  /* not NaN */
+        best[l] = take ? v : best[l];
+        arg[l] = take ? (int32_t)k : arg[l];
+        bx[l] = take ? P[0] * g0 + P[3] * g1 + P[6] * g2 : bx[l];  /* A^-T grad */
+        by[l] = take ? P[1] * g0 + P[4] * g1 + P[7] * g2 : by[l];
+        bz[l] = take ? P[2] * g0 + P[5] * g1 + P[8] * g2 : bz[l];
+    }
+    if (bd)
+        for (int l = 0; l < n; ++l)
+            if (need[l]) bd->bound[bd->row[l] + k] = val[l] + rounding - lk * bd->path[l];
+}
+
+/* The composed field at up to POINT_BLOCK points of pose b at once, the points in SIMD lanes
+ * (fields.py _pair_fields, _window, _segment_distance, compact_map; compose.py with every code
+ * max). For each bone, the lanes inside its support capsule whose window value can exceed their
+ * best value so far evaluate its HRBF or grid (a field's value is at most its window value, so
+ * the others cannot win); the larger value wins, and among equal maxima the lowest field index,
+ * as torch's argmax, in whatever order the bones are visited. Without bounds the bones are
+ * visited in index order; with them (implicit_project), first each lane's previous winner,
+ * which usually gives the best value at once, then the others whose bound can reach it. A lane
+ * whose point is NaN, or whose evaluated value is NaN, returns NaN. x, y, z (n <= POINT_BLOCK,
+ * the rest padding); value, gx, gy, gz out; arg out (the winning field, -1 where every field is
+ * 0), or NULL. */
+static void SFX(field_block)(const SFX(Field) *fd, const SFX(Bounds) *bd, int64_t b, int n,
+                             const REAL *px, const REAL *py, const REAL *pz, REAL *value,
+                             REAL *gx, REAL *gy, REAL *gz, int32_t *arg_out)
+{
+    enum { L = POINT_BLOCK };
     REAL x[L], y[L], z[L], best[L], bx[L], by[L], bz[L];
+    int32_t arg[L];
     int8_t nan_[L];
+    int32_t cand[L];
     /* the block's bounding sphere (finite points only): bones whose capsule sphere misses it
      * are skipped for the whole block (a 163-joint rig tests each bone once, not per lane) */
     REAL centre[3] = {0, 0, 0}, spread = 0;
@@ -109,7 +287,7 @@ static void SFX(field_block)(const SFX(Field) *fd, int64_t b, int n, const REAL 
         REAL pad = (REAL)NAN;                       /* padding lanes are never inside */
         x[l] = l < n ? px[l] : pad; y[l] = l < n ? py[l] : pad; z[l] = l < n ? pz[l] : pad;
         nan_[l] = x[l] != x[l] || y[l] != y[l] || z[l] != z[l];
-        best[l] = 0; bx[l] = by[l] = bz[l] = 0;
+        best[l] = 0; bx[l] = by[l] = bz[l] = 0; arg[l] = -1;
         if (l < n && isfinite(x[l]) && isfinite(y[l]) && isfinite(z[l])) {
             centre[0] += x[l]; centre[1] += y[l]; centre[2] += z[l]; ++finite;
         }
@@ -123,103 +301,34 @@ static void SFX(field_block)(const SFX(Field) *fd, int64_t b, int n, const REAL 
             spread = e2 > spread ? e2 : spread;
         }
         spread = SQRT(spread) * (1 + (REAL)1e-5);   /* round-off of the centroid */
-    }
-    for (int64_t k = 0; k < fd->F; ++k) {
-        const REAL *P = fd->posed + (b * fd->F + k) * POSED_PARAMS;
-        const REAL *p = fd->params + k * FIELD_PARAMS;
-        if (!finite) break;                          /* no point can be inside */
-        REAL mx = centre[0] - P[12], my = centre[1] - P[13], mz = centre[2] - P[14];
-        REAL reach = spread + SQRT(P[15]);
-        if (mx * mx + my * my + mz * mz > reach * reach) continue;  /* NaN: not skipped */
-        const REAL ax = p[3] - p[0], ay = p[4] - p[1], az = p[5] - p[2];
-        /* per-bone reciprocals: the lanes multiply (a division per lane costs 10x a product) */
-        const REAL inv_axis2 = 1 / (ax * ax + ay * ay + az * az), inv_span = 1 / (p[8] - p[7]);
-        const REAL inv_scale = 1 / p[12], inv_radius = 1 / p[6];
-        REAL qx[L], qy[L], qz[L], ux[L], uy[L], uz[L], wv[L], wd[L];
-        int8_t need[L];
-        int any = 0;
-#pragma omp simd reduction(| : any)
-        for (int l = 0; l < L; ++l) {
-            REAL yx = P[0] * x[l] + P[1] * y[l] + P[2] * z[l] - P[9];
-            REAL yy = P[3] * x[l] + P[4] * y[l] + P[5] * z[l] - P[10];
-            REAL yz = P[6] * x[l] + P[7] * y[l] + P[8] * z[l] - P[11];
-            REAL rel = (yx - p[0]) * ax + (yy - p[1]) * ay + (yz - p[2]) * az;
-            REAL t = rel * inv_axis2;
-            t = t < 0 ? 0 : (t > 1 ? 1 : t);
-            REAL dx = yx - (p[0] + t * ax), dy = yy - (p[1] + t * ay), dz = yz - (p[2] + t * az);
-            REAL dist = SQRT(dx * dx + dy * dy + dz * dz);
-            REAL inv_dist = 1 / (dist > tiny ? dist : tiny);
-            ux[l] = dx * inv_dist; uy[l] = dy * inv_dist; uz[l] = dz * inv_dist;
-            REAL u = (dist - p[7]) * inv_span;
-            u = u < 0 ? 0 : (u > 1 ? 1 : u);
-            wv[l] = 1 - u * u * u * (u * (6 * u - 15) + 10);
-            wd[l] = -30 * u * u * (1 - u) * (1 - u) * inv_span;
-            need[l] = dist < p[8] && wv[l] > best[l];  /* inside, and able to win */
-            any |= need[l];
-            qx[l] = (yx - p[9]) * inv_scale; qy[l] = (yy - p[10]) * inv_scale;
-            qz[l] = (yz - p[11]) * inv_scale;
-        }
-        if (!any) continue;
-        REAL h[L], hx[L], hy[L], hz[L];
-        if (fd->grid_index[k] >= 0) {
-            const REAL *table = fd->grids + fd->grid_index[k] * 4 * nn * nn * nn;
-#pragma omp simd
-            for (int l = 0; l < L; ++l) {
-                REAL q[3] = {qx[l], qy[l], qz[l]}, frac[3];
-                int64_t cell[3];
-                for (int c = 0; c < 3; ++c) {
-                    REAL u = (q[c] - p[13 + c]) / (p[16 + c] - p[13 + c]);
-                    u = (u < 0 ? 0 : (u > 1 ? 1 : u)) * (REAL)(nn - 1);
-                    u = need[l] ? u : 0;              /* lanes not evaluated read node 0 */
-                    int64_t i = (int64_t)u;
-                    i = i > nn - 2 ? nn - 2 : i;
-                    cell[c] = i;
-                    frac[c] = u - (REAL)i;
-                }
-                const int64_t base = 4 * ((cell[0] * nn + cell[1]) * nn + cell[2]);
-                REAL o0 = 0, o1 = 0, o2 = 0, o3 = 0;
-                for (int corner = 0; corner < 8; ++corner) {
-                    int c0 = (corner >> 2) & 1, c1 = (corner >> 1) & 1, c2 = corner & 1;
-                    REAL w = (c0 ? frac[0] : 1 - frac[0]) * (c1 ? frac[1] : 1 - frac[1]);
-                    w = w * (c2 ? frac[2] : 1 - frac[2]);
-                    const REAL *node = table + base + 4 * ((c0 * nn + c1) * nn + c2);
-                    o0 = o0 + w * node[0]; o1 = o1 + w * node[1];
-                    o2 = o2 + w * node[2]; o3 = o3 + w * node[3];
-                }
-                h[l] = o0; hx[l] = o1; hy[l] = o2; hz[l] = o3;
+        if (bd) {
+            /* the lanes' previous winners first, each once, in index order */
+            int32_t leads[L];
+            int count = 0;
+            for (int l = 0; l < n; ++l) {
+                int32_t k = bd->lead[l], j = count;
+                if (k < 0) continue;
+                while (j > 0 && leads[j - 1] > k) --j;
+                if (j > 0 && leads[j - 1] == k) continue;
+                memmove(leads + j + 1, leads + j, sizeof(int32_t) * (size_t)(count - j));
+                leads[j] = k; ++count;
             }
-        } else {
-            const REAL *pl = fd->poly + 4 * k;
-            SFX(hrbf_lanes)(fd->soa + k * 8 * N, N, qx, qy, qz, htiny, h, hx, hy, hz);
-#pragma omp simd
-            for (int l = 0; l < L; ++l) {
-                h[l] += pl[0] + pl[1] * qx[l] + pl[2] * qy[l] + pl[3] * qz[l];
-                hx[l] += pl[1]; hy[l] += pl[2]; hz[l] += pl[3];
+            for (int j = 0; j < count; ++j) {
+                for (int l = 0; l < L; ++l) cand[l] = l < n && bd->lead[l] == leads[j];
+                SFX(visit_bone)(fd, bd, b, leads[j], n, x, y, z, centre, spread, cand, best,
+                                arg, bx, by, bz, nan_);
             }
         }
-#pragma omp simd
-        for (int l = 0; l < L; ++l) {
-            REAL xr = h[l] * p[12] * inv_radius;
-            xr = xr < -1 ? -1 : (xr > 1 ? 1 : xr);
-            REAL x2 = xr * xr;
-            REAL tv = xr * (x2 * (-(REAL)(3.0 / 16.0) * x2 + (REAL)(5.0 / 8.0)) - (REAL)(15.0 / 16.0))
-                      + (REAL)0.5;
-            REAL td = -(REAL)(15.0 / 16.0) * (1 - x2) * (1 - x2) * inv_radius;
-            REAL a = td * wv[l], e = tv * wd[l];
-            REAL g0 = a * hx[l] + e * ux[l], g1 = a * hy[l] + e * uy[l], g2 = a * hz[l] + e * uz[l];
-            REAL v = tv * wv[l];
-            int evaluated = need[l];
-            nan_[l] |= evaluated && v != v;
-            int take = evaluated && v > best[l];     /* false for NaN */
-            best[l] = take ? v : best[l];
-            bx[l] = take ? P[0] * g0 + P[3] * g1 + P[6] * g2 : bx[l];  /* A^-T grad */
-            by[l] = take ? P[1] * g0 + P[4] * g1 + P[7] * g2 : by[l];
-            bz[l] = take ? P[2] * g0 + P[5] * g1 + P[8] * g2 : bz[l];
+        for (int64_t k = 0; k < fd->F; ++k) {
+            for (int l = 0; l < L; ++l) cand[l] = l < n && !(bd && bd->lead[l] == k);
+            SFX(visit_bone)(fd, bd, b, k, n, x, y, z, centre, spread, cand, best, arg, bx, by,
+                            bz, nan_);
         }
     }
     for (int l = 0; l < n; ++l) {
         value[l] = nan_[l] ? (REAL)NAN : best[l];
         gx[l] = bx[l]; gy[l] = by[l]; gz[l] = bz[l];
+        if (arg_out) arg_out[l] = arg[l];
     }
 }
 
@@ -240,7 +349,8 @@ void SFX(implicit_field)(int64_t B, int64_t P, int64_t F, int64_t N, int64_t n,
         const REAL *pts = points + 3 * (b * P + p0);
         for (int l = 0; l < count; ++l)
             for (int c = 0; c < 3; ++c) xs[c][l] = pts[3 * l + c];
-        SFX(field_block)(&fd, b, count, xs[0], xs[1], xs[2], out[0], out[1], out[2], out[3]);
+        SFX(field_block)(&fd, NULL, b, count, xs[0], xs[1], xs[2], out[0], out[1], out[2],
+                          out[3], NULL);
         for (int l = 0; l < count; ++l) {
             value[b * P + p0 + l] = out[0][l];
             for (int c = 0; c < 3; ++c) grad[3 * (b * P + p0 + l) + c] = out[1 + c][l];
@@ -251,6 +361,26 @@ void SFX(implicit_field)(int64_t B, int64_t P, int64_t F, int64_t N, int64_t n,
 static inline int SFX(finite3)(const REAL *x)
 {
     return isfinite(x[0]) && isfinite(x[1]) && isfinite(x[2]);
+}
+
+/* A bound of ||M||_2 for M = A^-1 (row-major, the posed table's first 9 entries): the smaller of
+ * the Frobenius norm and sqrt of Gershgorin's bound of lambda_max(M^T M) (exactly 1 for a
+ * rotation, where Frobenius gives sqrt 3), enlarged for round-off (fields.py, _posed_bones). */
+static inline REAL SFX(inverse_norm_bound)(const REAL *M)
+{
+    double gram[3][3], frob = 0, gersh = 0;
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j) {
+            gram[i][j] = 0;
+            for (int r = 0; r < 3; ++r) gram[i][j] += (double)M[3 * r + i] * (double)M[3 * r + j];
+        }
+    for (int i = 0; i < 3; ++i) {
+        double row = fabs(gram[i][0]) + fabs(gram[i][1]) + fabs(gram[i][2]);
+        gersh = row > gersh ? row : gersh;
+        frob += gram[i][i];
+    }
+    double bound = frob < gersh ? frob : gersh;
+    return (REAL)(sqrt(bound) * (1 + 1e-5));
 }
 
 /* projection.py, project_to_iso: the iteration loop, in place on v (B, V, 3). iso (B, V);
@@ -282,13 +412,23 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
     const REAL divergence = (REAL)options[OPT_DIVERGENCE];
     const int64_t iterations = flags[FLAG_ITERATIONS], rollback = flags[FLAG_ROLLBACK];
     const int relax = flags[FLAG_RELAX] && offsets != NULL;
-    REAL *work = (REAL *)malloc(sizeof(REAL) * (size_t)(17 * V + 1));
+    REAL *work = (REAL *)malloc(sizeof(REAL) * (size_t)(21 * V + F + 1));
     uint8_t *active = (uint8_t *)malloc((size_t)V + 1);
-    int64_t *listed = (int64_t *)malloc(sizeof(int64_t) * (size_t)(V + 1));
-    if (!work || !active || !listed) { free(work); free(active); free(listed); return -1; }
+    int64_t *listed = (int64_t *)malloc(sizeof(int64_t) * (size_t)(2 * V + F + 3));
+    int32_t *lead = (int32_t *)malloc(sizeof(int32_t) * (size_t)(V + 1));
+    /* the Lipschitz bounds (field_block), (V, F); without them (a huge rig, or no memory for
+     * them) every evaluation visits every field as before, with the same result */
+    REAL *bound = flags[FLAG_BOUNDS] && (size_t)V * (size_t)F <= MAX_BOUNDS
+                      ? (REAL *)malloc(sizeof(REAL) * ((size_t)V * (size_t)F + 1)) : NULL;
+    if (!work || !active || !listed || !lead) {
+        free(work); free(active); free(listed); free(lead); free(bound);
+        return -1;
+    }
     REAL *moved = work, *direction = work + 3 * V, *previous_direction = work + 6 * V;
     REAL *previous_v = work + 9 * V, *mu = work + 12 * V;
     REAL *field_value = work + 13 * V, *field_grad = work + 14 * V;
+    REAL *path = work + 17 * V, *last_x = work + 18 * V, *lipschitz = work + 21 * V;
+    int64_t *order = listed + V, *bucket = listed + 2 * V;  /* bucket: F + 2 counters */
     for (int64_t b = 0; b < B; ++b) {
         REAL *vb = v + 3 * b * V;
         const REAL *isob = iso + b * V, *nb = normals ? normals + 3 * b * V : NULL;
@@ -300,7 +440,15 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
             for (int c = 0; c < 3; ++c) {
                 previous_direction[3 * i + c] = 0;
                 previous_v[3 * i + c] = vb[3 * i + c];
+                last_x[3 * i + c] = vb[3 * i + c];
             }
+            path[i] = 0; lead[i] = -1;
+        }
+        if (bound) {
+            for (int64_t e = 0; e < V * F; ++e) bound[e] = (REAL)INFINITY;  /* never seen */
+            for (int64_t k = 0; k < F; ++k)
+                lipschitz[k] = params[k * FIELD_PARAMS + 19]
+                               * SFX(inverse_norm_bound)(posed + (b * F + k) * POSED_PARAMS);
         }
         done[b] = 0;
         /* The active vertices, in order: every pass below visits only them (a frozen vertex's
@@ -310,20 +458,48 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
         for (int64_t i = 0; i < V; ++i) listed[i] = i;
         for (int64_t it = 0; it <= iterations; ++it) {
             int any = 0;
-            /* The field at the active vertices, POINT_BLOCK of them at a time. */
+            /* The field at the active vertices, POINT_BLOCK of them at a time, grouped by the
+             * field that won at their previous evaluation (a counting sort, stable: within a
+             * group the vertices keep their mesh order), so that a block's lanes mostly share
+             * the bones they need. */
+            const int64_t *visit = listed;
+            if (bound && it > 0) {
+                for (int64_t k = 0; k < F + 2; ++k) bucket[k] = 0;
+                for (int64_t t = 0; t < count; ++t) ++bucket[lead[listed[t]] + 2];
+                for (int64_t k = 1; k < F + 2; ++k) bucket[k] += bucket[k - 1];
+                for (int64_t t = 0; t < count; ++t) order[bucket[lead[listed[t]] + 1]++] = listed[t];
+                visit = order;
+            }
             const int64_t groups = (count + POINT_BLOCK - 1) / POINT_BLOCK;
 #pragma omp parallel for schedule(dynamic, 4) num_threads(threads) if (threads > 1)
             for (int64_t group = 0; group < groups; ++group) {
                 const int64_t first = group * POINT_BLOCK;
                 const int m = (int)(count - first < POINT_BLOCK ? count - first : POINT_BLOCK);
-                REAL xs[3][POINT_BLOCK], out[4][POINT_BLOCK];
-                for (int l = 0; l < m; ++l)
-                    for (int c = 0; c < 3; ++c) xs[c][l] = vb[3 * listed[first + l] + c];
-                SFX(field_block)(&fd, b, m, xs[0], xs[1], xs[2], out[0], out[1], out[2], out[3]);
+                REAL xs[3][POINT_BLOCK], out[4][POINT_BLOCK], lane_path[POINT_BLOCK] = {0};
+                int64_t ids[POINT_BLOCK];
+                int32_t rows[POINT_BLOCK] = {0};
+                int32_t leads[POINT_BLOCK], won[POINT_BLOCK];
                 for (int l = 0; l < m; ++l) {
-                    const int64_t i = listed[first + l];
+                    const int64_t i = visit[first + l];
+                    REAL *seen = last_x + 3 * i, step2 = 0;
+                    for (int c = 0; c < 3; ++c) {
+                        xs[c][l] = vb[3 * i + c];
+                        step2 += (xs[c][l] - seen[c]) * (xs[c][l] - seen[c]);
+                        seen[c] = xs[c][l];
+                    }
+                    path[i] += SQRT(step2);   /* any move: a step, relaxation, a rollback */
+                    ids[l] = i; rows[l] = (int32_t)(i * F); lane_path[l] = path[i]; leads[l] = lead[i];
+                }
+                for (int l = m; l < POINT_BLOCK; ++l) leads[l] = -1;
+                SFX(Bounds) bd = {.lipschitz = lipschitz, .bound = bound, .row = rows,
+                                  .path = lane_path, .lead = leads};
+                SFX(field_block)(&fd, bound ? &bd : NULL, b, m, xs[0], xs[1], xs[2], out[0],
+                                 out[1], out[2], out[3], won);
+                for (int l = 0; l < m; ++l) {
+                    const int64_t i = ids[l];
                     field_value[i] = out[0][l];
                     for (int c = 0; c < 3; ++c) field_grad[3 * i + c] = out[1 + c][l];
+                    lead[i] = won[l];
                 }
             }
             /* Evaluate, classify, roll back contacts, take the clamped Newton step. */
@@ -425,6 +601,8 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
     free(work);
     free(active);
     free(listed);
+    free(lead);
+    free(bound);
     return 0;
 }
 

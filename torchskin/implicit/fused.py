@@ -43,6 +43,8 @@ def field_tables(field, dtype: torch.dtype) -> dict:  # noqa: ANN001 - SkinningF
         if same and built_versions == versions:
             return tables
 
+    from .bounds import field_lipschitz, field_rounding  # bounds -> fields -> this module
+
     def cast(name: str) -> torch.Tensor:
         return getattr(field, name).to(dtype)
 
@@ -58,6 +60,8 @@ def field_tables(field, dtype: torch.dtype) -> dict:  # noqa: ANN001 - SkinningF
             cast("scale")[:, None],
             cast("grid_lo"),
             cast("grid_hi"),
+            field_lipschitz(field).to(dtype)[:, None],
+            field_rounding(field, dtype).to(dtype)[:, None],
         ],
         dim=1,
     ).contiguous()
@@ -96,6 +100,9 @@ class FusedField:
         self.dtype = dtype
         self.tables = field_tables(field, dtype)
         self.posed = _posed_table(field, transforms, dtype).contiguous()
+        # The loop's Lipschitz bounds (field_lipschitz); False visits every field every time,
+        # with the same result: for tests.
+        self.bounds = True
 
     def __call__(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         values, grads = _kernels.implicit_field(points.to(self.dtype), self.tables, self.posed)
@@ -118,8 +125,9 @@ class FusedField:
         mode = 1 if rollback is True else (2 if rollback == "auto" and normals is not None else 0)
         numbers = {**options, "cos_contact": math.cos(math.radians(options["contact_angle"]))}
         return _kernels.implicit_project(
-            vertices, iso, self.tables, self.posed, numbers, normals, max_step, rings, mode
-        )
+            vertices, iso, self.tables, self.posed, numbers, normals, max_step, rings, mode,
+            self.bounds,
+        )  # fmt: skip
 
 
 def fused_field(field, points: torch.Tensor, transforms: torch.Tensor) -> FusedField | None:  # noqa: ANN001

@@ -1,0 +1,108 @@
+"""Bounds on each field of a :class:`~torchskin.implicit.fields.SkinningField`, for the fused
+projection loop's field skipping (``torchskin/_kernels/implicit_body.h``, ``Bounds``).
+
+Between two evaluations at a vertex a field cannot rise by more than its Lipschitz bound times
+the distance moved, so a field whose last value plus that cannot reach the best value at the
+vertex is not evaluated. The loop's result is then the max over all fields, as when it visits
+every one, provided that
+
+- :func:`field_lipschitz` bounds ``|grad f_k|``, and
+- :func:`field_rounding` bounds how far the field's value in the loop's dtype can lie from the
+  exact one (float32 HRBFs are ill-conditioned: on MakeHuman a few fields are off by up to 0.15
+  in float32, most by 5e-5).
+
+Both are sampled on a lattice over each support capsule's box (the HRBF has no closed-form
+bound) and enlarged by a margin; a gridded field's Lipschitz bound is one by construction.
+``tests/test_kernels_implicit.py`` checks them and that the loop's result is unchanged.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .fields import _segment_distance, _window, compact_map
+
+__all__ = ["field_lipschitz", "field_rounding"]
+
+# The lattice (points per axis) and the factors on its sampled maxima. On the fields of the
+# shared models and the bench tubes a 96^3 lattice finds at most 1.2x the largest gradient of
+# this one; the rounding error, erratic from point to point, moved by up to 1.5x between
+# lattices of 12, 20 and 32.
+_LATTICE = 20
+_LIPSCHITZ_MARGIN = 1.5
+_ROUNDING_MARGIN = 3.0
+
+
+def _lattice(field, rows: torch.Tensor) -> tuple[torch.Tensor, ...]:  # noqa: ANN001
+    """Rest points ``y (F', M, 3)`` on each field's capsule box, their unit coordinates ``q``,
+    and the window ``(w, w')`` there, float64."""
+    dtype = torch.float64
+    start, end = field.seg_start.to(dtype)[rows], field.seg_end.to(dtype)[rows]
+    radius = field.radius.to(dtype)[rows]
+    inner, outer = field.window.to(dtype)[0] * radius, field.window.to(dtype)[1] * radius
+    lo = torch.minimum(start, end) - outer[:, None]
+    hi = torch.maximum(start, end) + outer[:, None]
+    t = torch.linspace(0, 1, _LATTICE, dtype=dtype)
+    unit = torch.stack(torch.meshgrid(t, t, t, indexing="ij"), -1).reshape(-1, 3)
+    y = lo[:, None] + unit * (hi - lo)[:, None]
+    q = (y - field.offset.to(dtype)[rows, None]) / field.scale.to(dtype)[rows, None, None]
+    dist, _ = _segment_distance(y, start[:, None], end[:, None])
+    w, w_slope = _window(dist, inner[:, None], outer[:, None])
+    return y, q, w, w_slope
+
+
+@torch.no_grad()
+def field_lipschitz(field) -> torch.Tensor:  # noqa: ANN001 - SkinningField
+    """``(F,)`` float64 bounds of ``|grad f_k|`` in each field's rest frame.
+
+    With ``f = tf(h) w(d)``, ``|grad f| <= |tf'(h)| w |grad h| + tf |w'(d)|``:
+
+    - an exact HRBF field takes the largest value of that sum on the lattice, times a margin;
+    - a gridded field takes ``max |tf'| = 15 / (16 R)`` times the largest gradient the
+      trilinear interpolation can have (its steps between grid nodes), plus ``max |w'| =
+      15 / (8 (b - a) R)``.
+
+    The loop multiplies it by a bound of ``||A^-1||`` for each pose's posed frame.
+    """
+    dtype = torch.float64
+    radius = field.radius.to(dtype)
+    span = (field.window.to(dtype)[1] - field.window.to(dtype)[0]) * radius
+    bounds = torch.zeros(field.num_fields, dtype=dtype)
+    exact = field.grid_index < 0
+    if bool(exact.any()):
+        rows = exact.nonzero().squeeze(1)
+        _, q, w, w_slope = _lattice(field, rows)
+        h, grad_h = field._hrbf(q.to(field.centers.dtype), rows)
+        h = h.to(dtype) * field.scale.to(dtype)[rows, None]
+        tf, tf_slope = compact_map(h, radius[rows, None])
+        sample = tf_slope.abs() * w * grad_h.to(dtype).norm(dim=-1) + tf * w_slope.abs()
+        bounds[rows] = _LIPSCHITZ_MARGIN * sample.amax(1)
+    if bool((~exact).any()):
+        rows = (~exact).nonzero().squeeze(1)
+        grids = field.grid_values.to(dtype)[field.grid_index[rows], 0]  # (F', n, n, n) h
+        spacing = (field.grid_hi - field.grid_lo).to(dtype)[rows] / (grids.shape[-1] - 1)
+        steps = [grids.diff(dim=1 + c).abs().flatten(1).amax(1) / spacing[:, c] for c in range(3)]
+        grad_h = torch.stack(steps, -1).norm(dim=-1)
+        bounds[rows] = 15 / (16 * radius[rows]) * grad_h + 15 / (8 * span[rows])
+    return bounds
+
+
+@torch.no_grad()
+def field_rounding(field, dtype: torch.dtype) -> torch.Tensor:  # noqa: ANN001 - SkinningField
+    """``(F,)`` float64 bounds of how far two evaluations of ``f_k`` in ``dtype`` can differ from
+    what the exact values allow: twice the largest ``|f_k - f_k^(float64)|`` on the lattice with
+    the HRBF (or grid) in float32, times a margin, and for float64 that scaled by the ratio of
+    the two machine epsilons. At least 64 epsilons of ``dtype``."""
+    if field.num_fields == 0:
+        return torch.zeros(0, dtype=torch.float64)
+    rows = torch.arange(field.num_fields)
+    _, q, w, _ = _lattice(field, rows)
+    scale, radius = field.scale.double()[:, None], field.radius.double()[:, None]
+    exact, _ = field._hrbf(q, None)
+    single, _ = field._hrbf(q.float(), None)
+    f_exact, _ = compact_map(exact.double() * scale, radius)
+    f_single, _ = compact_map(single.double() * scale, radius)
+    error = 2 * _ROUNDING_MARGIN * ((f_single - f_exact).abs() * w).amax(1)
+    if dtype == torch.float64:
+        error = error * (torch.finfo(torch.float64).eps / torch.finfo(torch.float32).eps)
+    return error.clamp_min(64 * torch.finfo(dtype).eps)
