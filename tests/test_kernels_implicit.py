@@ -9,11 +9,12 @@ import pytest
 import torch
 
 from torchskin import _kernels
+from torchskin.errors import ValueCheckError
 from torchskin.functional.lbs import linear_blend_skinning
 from torchskin.implicit.bounds import field_lipschitz, field_rounding
 from torchskin.implicit.compose import compose_tree
 from torchskin.implicit.fields import fit_skinning_field
-from torchskin.implicit.fused import FusedField, fused_field
+from torchskin.implicit.fused import FusedField, _posed_table, fused_field
 from torchskin.implicit.mesh_ops import smooth_contacts, vertex_normals
 from torchskin.implicit.methods import implicit_rig, implicit_skinning
 from torchskin.implicit.projection import CONTACT, OUTSIDE, project_to_iso
@@ -148,7 +149,8 @@ def test_final_residual_is_the_field_at_the_returned_vertices(rig, options, kern
     with _kernels.use_kernels(False):
         values, _ = rig_.field.evaluate(result.vertices, transforms)
     expected = (rig_.iso.double() - values).abs()
-    torch.testing.assert_close(result.residual, expected, rtol=0, atol=1e-13)
+    # 1e-12: the fused path inverts the bone frames itself (adjugate, not LU)
+    torch.testing.assert_close(result.residual, expected, rtol=0, atol=1e-12)
 
 
 def test_fused_projection_float32_is_float32_round_off(rig) -> None:  # noqa: ANN001
@@ -240,6 +242,23 @@ def test_field_bounds_hold_for_every_field() -> None:
         single, _ = copy.deepcopy(each).float().bone_fields(points.float(), identity.float())
         assert bool(((single.double() - values).abs() <= rounding / 2).all())
         assert bool((field_rounding(each, torch.float64) < rounding * 1e-7).all())
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_posed_table_equals_the_pytorch_bone_data(rig, dtype) -> None:  # noqa: ANN001
+    """The C posed table (adjugate inverse, shift, capsule sphere) against _posed_bones, for
+    rigid and stretched frames; a singular frame is the PyTorch path's named error."""
+    field = rig[0].field
+    for transforms in (_bend(POSES, dtype), _scaled(_bend(POSES, dtype))):
+        table = _posed_table(field, transforms, dtype)
+        inverse, shift, middle, reach = field._posed_bones(transforms, dtype)
+        expected = torch.cat([inverse.flatten(-2), shift, middle, (reach * reach)[..., None]], -1)
+        tolerance = 1e-5 if dtype == torch.float32 else 1e-12
+        torch.testing.assert_close(table, expected, rtol=tolerance, atol=tolerance)
+    singular = _bend(POSES, dtype)
+    singular[1, 2, :3, :3] = 0
+    with pytest.raises(ValueCheckError, match=r"transforms\[1, 2\]"):
+        _posed_table(field, singular, dtype)
 
 
 def test_fused_field_equals_composition_everywhere(rig) -> None:  # noqa: ANN001

@@ -50,6 +50,7 @@ __all__ = [
     "hrbf_forward",
     "implicit_field",
     "implicit_project",
+    "posed_table",
     "smooth_contacts",
     "vertex_normals",
 ]
@@ -187,6 +188,8 @@ def _declare(library: ctypes.CDLL) -> None:
             [i64] * 5 + [ptr] * 6 + [real] + [ptr] * 14 + [cint]
         )
         getattr(library, f"implicit_project_{suffix}").restype = cint
+        getattr(library, f"posed_table_{suffix}").argtypes = [i64] * 3 + [ptr] * 6
+        getattr(library, f"posed_table_{suffix}").restype = i64
         getattr(library, f"smooth_contacts_{suffix}").argtypes = (
             [i64] * 2 + [ptr] * 6 + [i64] * 2 + [ptr] + [cint]
         )
@@ -762,6 +765,27 @@ def _field_arguments(tables: dict, posed: torch.Tensor) -> tuple:
         grids.data_ptr(),
         tables["hrbf_tiny"],
     )
+
+
+def posed_table(
+    transforms: torch.Tensor, bones: torch.Tensor, start: torch.Tensor, end: torch.Tensor,
+    outer: torch.Tensor,
+) -> tuple[torch.Tensor, int]:  # fmt: skip
+    """The kernels' per-pose bone data ``(B, F, 16)`` (``A^-1``, ``shift``, the capsule
+    sphere's middle and squared reach; implicit_body.h, ``posed_table``) from ``transforms
+    (B, J, 4, 4)``, the fields' joints ``bones (F,)``, their segments ``(F, 3)`` and outer radii
+    ``(F,)``, all in the transforms' dtype; and ``1 + b F + k`` of the first singular or
+    non-finite block ``(b, bones[k])``, or 0."""
+    dtype = transforms.dtype
+    transforms = transforms.contiguous()
+    bones = bones.long().contiguous()
+    start, end, outer = (t.to(dtype).contiguous() for t in (start, end, outer))
+    out = torch.empty((transforms.shape[0], bones.shape[0], 16), dtype=dtype)
+    bad = getattr(_library(), f"posed_table_{_suffix(dtype)}")(
+        transforms.shape[0], transforms.shape[1], bones.shape[0], transforms.data_ptr(),
+        bones.data_ptr(), start.data_ptr(), end.data_ptr(), outer.data_ptr(), out.data_ptr(),
+    )  # fmt: skip
+    return out, int(bad)
 
 
 def implicit_field(

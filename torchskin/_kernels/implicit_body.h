@@ -332,6 +332,70 @@ static void SFX(field_block)(const SFX(Field) *fd, const SFX(Bounds) *bd, int64_
     }
 }
 
+/* fields.py, SkinningField._posed_bones, for the kernels: out (B, F, POSED_PARAMS) from the
+ * transforms (B, J, 4, 4) of the fields' joints bones (F,): A^-1 (adjugate over determinant, in
+ * double), shift = A^-1 t, the posed middle A (s + e) / 2 + t of each bone segment s-e (F, 3
+ * each), and the squared reach ((|e - s| / 2 + outer) ||A||, enlarged for round-off) of its
+ * capsule's bounding sphere, outer (F,) = b R, with ||A||_2 bounded by the smaller of the
+ * Frobenius norm and sqrt of Gershgorin's bound of lambda_max(A^T A). Returns 0, or 1 + the
+ * index b F + k of the first singular or non-finite block (the caller raises). */
+int64_t SFX(posed_table)(int64_t B, int64_t J, int64_t F, const REAL *transforms,
+                         const int64_t *bones, const REAL *start, const REAL *end,
+                         const REAL *outer, REAL *out)
+{
+    for (int64_t b = 0; b < B; ++b)
+        for (int64_t k = 0; k < F; ++k) {
+            const REAL *T = transforms + 16 * (b * J + bones[k]);
+            REAL *o = out + POSED_PARAMS * (b * F + k);
+            double a[3][3], t[3], inv[3][3];
+            for (int r = 0; r < 3; ++r) {
+                for (int c = 0; c < 3; ++c) a[r][c] = T[4 * r + c];
+                t[r] = T[4 * r + 3];
+            }
+            inv[0][0] = a[1][1] * a[2][2] - a[1][2] * a[2][1];
+            inv[0][1] = a[0][2] * a[2][1] - a[0][1] * a[2][2];
+            inv[0][2] = a[0][1] * a[1][2] - a[0][2] * a[1][1];
+            inv[1][0] = a[1][2] * a[2][0] - a[1][0] * a[2][2];
+            inv[1][1] = a[0][0] * a[2][2] - a[0][2] * a[2][0];
+            inv[1][2] = a[0][2] * a[1][0] - a[0][0] * a[1][2];
+            inv[2][0] = a[1][0] * a[2][1] - a[1][1] * a[2][0];
+            inv[2][1] = a[0][1] * a[2][0] - a[0][0] * a[2][1];
+            inv[2][2] = a[0][0] * a[1][1] - a[0][1] * a[1][0];
+            double det = a[0][0] * inv[0][0] + a[0][1] * inv[1][0] + a[0][2] * inv[2][0];
+            int bad = !(det != 0) || !isfinite(det);
+            double frob = 0, gersh = 0, mid[3], len2 = 0;
+            for (int r = 0; r < 3; ++r) {
+                double row = 0;
+                for (int c = 0; c < 3; ++c) {
+                    inv[r][c] /= det;
+                    bad |= !isfinite(inv[r][c]);
+                    double g = a[0][r] * a[0][c] + a[1][r] * a[1][c] + a[2][r] * a[2][c];
+                    row += fabs(g);
+                    frob += a[r][c] * a[r][c];
+                }
+                gersh = row > gersh ? row : gersh;
+                mid[r] = 0.5 * ((double)start[3 * k + r] + (double)end[3 * k + r]);
+                double e = (double)end[3 * k + r] - (double)start[3 * k + r];
+                len2 += e * e;
+            }
+            if (bad) return 1 + b * F + k;
+            for (int r = 0; r < 3; ++r) {
+                double shift = 0, middle = t[r];
+                for (int c = 0; c < 3; ++c) {
+                    o[3 * r + c] = (REAL)inv[r][c];
+                    shift += inv[r][c] * t[c];
+                    middle += a[r][c] * mid[c];
+                }
+                o[9 + r] = (REAL)shift;
+                o[12 + r] = (REAL)middle;
+            }
+            double stretch = sqrt(gersh < frob ? gersh : frob);
+            double reach = (sqrt(len2) / 2 + (double)outer[k]) * stretch * (1 + 1e-6) + 1e-12;
+            o[15] = (REAL)(reach * reach);
+        }
+    return 0;
+}
+
 /* The composed field at points (B, P, 3): value (B, P), grad (B, P, 3). */
 void SFX(implicit_field)(int64_t B, int64_t P, int64_t F, int64_t N, int64_t n,
                         const REAL *params, const REAL *posed, const int64_t *grid_index,
@@ -383,6 +447,77 @@ static inline REAL SFX(inverse_norm_bound)(const REAL *M)
     return (REAL)(sqrt(bound) * (1 + 1e-5));
 }
 
+/* The per-pose state of implicit_project's loop that the classification reads and writes. */
+typedef struct {
+    REAL *vb, *init, *lastb, *previous_direction, *previous_v, *moved, *mu, *direction;
+    const REAL *isob, *nb, *limit;
+    int8_t *st;
+    uint8_t *active;
+    REAL divergence, tolerance, min_gradient, tiny, cos_contact, step, exponent;
+    int64_t rollback, it;
+} SFX(Loop);
+
+/* Classify vertex i after its evaluation (value f, gradient g), roll a contact back, and take
+ * the clamped Newton step into moved (projection.py, _loop); 1 while it stays active. */
+static inline int SFX(classify)(SFX(Loop) *c, int64_t i, REAL f, const REAL *g)
+{
+    REAL *x = c->vb + 3 * i;
+    REAL residual = c->isob[i] - f, absolute = fabs(residual);
+    REAL gsq = g[0] * g[0] + g[1] * g[1] + g[2] * g[2];
+    if (c->it == 0) c->init[i] = absolute;
+    c->lastb[i] = f;
+    int finite = isfinite(f) && SFX(finite3)(g) && SFX(finite3)(x);
+    int diverged = !finite || absolute > c->divergence * c->init[i] + c->tolerance;
+    int converged = !diverged && absolute < c->tolerance;
+    int outside = !diverged && !converged && gsq < c->min_gradient;
+    REAL scale = 1 / SQRT(gsq > c->tiny ? gsq : c->tiny), d[3];
+    for (int a = 0; a < 3; ++a) d[a] = g[a] * scale;
+    const REAL *pd = c->previous_direction + 3 * i;
+    int contact = !diverged && !converged && !outside && c->it > 0
+                  && d[0] * pd[0] + d[1] * pd[1] + d[2] * pd[2] < c->cos_contact;
+    if (converged) c->st[i] = CONVERGED;
+    if (contact) c->st[i] = CONTACT;
+    if (outside) c->st[i] = OUTSIDE;
+    if (diverged) c->st[i] = DIVERGED;
+    if (contact && c->rollback == 1) {
+        for (int a = 0; a < 3; ++a) x[a] = c->previous_v[3 * i + a];
+        c->lastb[i] = (REAL)NAN;
+    } else if (contact && c->rollback == 2 && c->nb) {
+        const REAL *ni = c->nb + 3 * i;
+        REAL before = -(pd[0] * ni[0] + pd[1] * ni[1] + pd[2] * ni[2]);
+        REAL after = -(d[0] * ni[0] + d[1] * ni[1] + d[2] * ni[2]);
+        if (after < before) {
+            for (int a = 0; a < 3; ++a) x[a] = c->previous_v[3 * i + a];
+            c->lastb[i] = (REAL)NAN;
+        }
+    }
+    if (converged || contact || outside || diverged) {
+        c->active[i] = 0;
+        for (int a = 0; a < 3; ++a) c->moved[3 * i + a] = x[a];
+        c->mu[i] = 0;
+        return 0;
+    }
+    REAL amount = c->step * residual / (gsq > c->tiny ? gsq : c->tiny), s[3];
+    for (int a = 0; a < 3; ++a) s[a] = amount * g[a];
+    if (c->limit) {
+        REAL length = SQRT(s[0] * s[0] + s[1] * s[1] + s[2] * s[2]);
+        if (length > c->limit[i]) {
+            REAL shrink = c->limit[i] / (length > c->tiny ? length : c->tiny);
+            for (int a = 0; a < 3; ++a) s[a] = s[a] * shrink;
+        }
+    }
+    for (int a = 0; a < 3; ++a) {
+        c->moved[3 * i + a] = x[a] + s[a];
+        c->direction[3 * i + a] = d[a];
+    }
+    REAL keep = 1 - absolute;
+    keep = keep < 0 ? 0 : (keep > 1 ? 1 : keep);
+    REAL k2 = keep * keep;                   /* the default exponent 4: no pow call */
+    REAL m = 1 - (c->exponent == 4 ? k2 * k2 : POW(keep, c->exponent));
+    c->mu[i] = m < 0 ? 0 : (m > 1 ? 1 : m);
+    return 1;
+}
+
 /* projection.py, project_to_iso: the iteration loop, in place on v (B, V, 3). iso (B, V);
  * normals (B, V, 3) or NULL; max_step (B, V) or NULL; rings as compressed rows, vertex i's
  * neighbours neighbours[offsets[i] .. offsets[i + 1]) with their ring weights (offsets (V + 1)
@@ -412,7 +547,7 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
     const REAL divergence = (REAL)options[OPT_DIVERGENCE];
     const int64_t iterations = flags[FLAG_ITERATIONS], rollback = flags[FLAG_ROLLBACK];
     const int relax = flags[FLAG_RELAX] && offsets != NULL;
-    REAL *work = (REAL *)malloc(sizeof(REAL) * (size_t)(21 * V + F + 1));
+    REAL *work = (REAL *)malloc(sizeof(REAL) * (size_t)(17 * V + F + 1));
     uint8_t *active = (uint8_t *)malloc((size_t)V + 1);
     int64_t *listed = (int64_t *)malloc(sizeof(int64_t) * (size_t)(2 * V + F + 3));
     int32_t *lead = (int32_t *)malloc(sizeof(int32_t) * (size_t)(V + 1));
@@ -426,8 +561,7 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
     }
     REAL *moved = work, *direction = work + 3 * V, *previous_direction = work + 6 * V;
     REAL *previous_v = work + 9 * V, *mu = work + 12 * V;
-    REAL *field_value = work + 13 * V, *field_grad = work + 14 * V;
-    REAL *path = work + 17 * V, *last_x = work + 18 * V, *lipschitz = work + 21 * V;
+    REAL *path = work + 13 * V, *last_x = work + 14 * V, *lipschitz = work + 17 * V;
     int64_t *order = listed + V, *bucket = listed + 2 * V;  /* bucket: F + 2 counters */
     for (int64_t b = 0; b < B; ++b) {
         REAL *vb = v + 3 * b * V;
@@ -435,6 +569,13 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
         const REAL *limit = max_step ? max_step + b * V : NULL;
         int8_t *st = status + b * V;
         REAL *init = initial + b * V, *lastb = last + b * V;
+        SFX(Loop) loop = {.vb = vb, .init = init, .lastb = lastb,
+                          .previous_direction = previous_direction, .previous_v = previous_v,
+                          .moved = moved, .mu = mu, .direction = direction, .isob = isob,
+                          .nb = nb, .limit = limit, .st = st, .active = active,
+                          .divergence = divergence, .tolerance = tolerance,
+                          .min_gradient = min_gradient, .tiny = tiny, .cos_contact = cos_contact,
+                          .step = step, .exponent = exponent, .rollback = rollback, .it = 0};
         for (int64_t i = 0; i < V; ++i) {
             active[i] = 1; st[i] = MAX_ITERATIONS;
             for (int c = 0; c < 3; ++c) {
@@ -458,6 +599,7 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
         for (int64_t i = 0; i < V; ++i) listed[i] = i;
         for (int64_t it = 0; it <= iterations; ++it) {
             int any = 0;
+            loop.it = it;
             /* The field at the active vertices, POINT_BLOCK of them at a time, grouped by the
              * field that won at their previous evaluation (a counting sort, stable: within a
              * group the vertices keep their mesh order), so that a block's lanes mostly share
@@ -470,8 +612,10 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
                 for (int64_t t = 0; t < count; ++t) order[bucket[lead[listed[t]] + 1]++] = listed[t];
                 visit = order;
             }
+            /* ... then each one classified and stepped (classify) by the thread that evaluated
+             * it: one pass and one barrier less per iteration */
             const int64_t groups = (count + POINT_BLOCK - 1) / POINT_BLOCK;
-#pragma omp parallel for schedule(dynamic, 4) num_threads(threads) if (threads > 1)
+#pragma omp parallel for schedule(dynamic, 4) reduction(|| : any) num_threads(threads) if (threads > 1)
             for (int64_t group = 0; group < groups; ++group) {
                 const int64_t first = group * POINT_BLOCK;
                 const int m = (int)(count - first < POINT_BLOCK ? count - first : POINT_BLOCK);
@@ -496,73 +640,10 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
                 SFX(field_block)(&fd, bound ? &bd : NULL, b, m, xs[0], xs[1], xs[2], out[0],
                                  out[1], out[2], out[3], won);
                 for (int l = 0; l < m; ++l) {
-                    const int64_t i = ids[l];
-                    field_value[i] = out[0][l];
-                    for (int c = 0; c < 3; ++c) field_grad[3 * i + c] = out[1 + c][l];
-                    lead[i] = won[l];
+                    const REAL g[3] = {out[1][l], out[2][l], out[3][l]};
+                    lead[ids[l]] = won[l];
+                    any |= SFX(classify)(&loop, ids[l], out[0][l], g);
                 }
-            }
-            /* Evaluate, classify, roll back contacts, take the clamped Newton step. */
-#pragma omp parallel for schedule(dynamic, 64) reduction(|| : any) num_threads(threads) if (threads > 1)
-            for (int64_t t = 0; t < count; ++t) {
-                const int64_t i = listed[t];
-                REAL *x = vb + 3 * i;
-                const REAL *g = field_grad + 3 * i;
-                REAL f = field_value[i];
-                REAL residual = isob[i] - f, absolute = fabs(residual);
-                REAL gsq = g[0] * g[0] + g[1] * g[1] + g[2] * g[2];
-                if (it == 0) init[i] = absolute;
-                lastb[i] = f;
-                int finite = isfinite(f) && SFX(finite3)(g) && SFX(finite3)(x);
-                int diverged = !finite || absolute > divergence * init[i] + tolerance;
-                int converged = !diverged && absolute < tolerance;
-                int outside = !diverged && !converged && gsq < min_gradient;
-                REAL scale = 1 / SQRT(gsq > tiny ? gsq : tiny), d[3];
-                for (int c = 0; c < 3; ++c) d[c] = g[c] * scale;
-                const REAL *pd = previous_direction + 3 * i;
-                int contact = !diverged && !converged && !outside && it > 0
-                              && d[0] * pd[0] + d[1] * pd[1] + d[2] * pd[2] < cos_contact;
-                if (converged) st[i] = CONVERGED;
-                if (contact) st[i] = CONTACT;
-                if (outside) st[i] = OUTSIDE;
-                if (diverged) st[i] = DIVERGED;
-                if (contact && rollback == 1) {
-                    for (int c = 0; c < 3; ++c) x[c] = previous_v[3 * i + c];
-                    lastb[i] = (REAL)NAN;
-                } else if (contact && rollback == 2 && nb) {
-                    const REAL *ni = nb + 3 * i;
-                    REAL before = -(pd[0] * ni[0] + pd[1] * ni[1] + pd[2] * ni[2]);
-                    REAL after = -(d[0] * ni[0] + d[1] * ni[1] + d[2] * ni[2]);
-                    if (after < before) {
-                        for (int c = 0; c < 3; ++c) x[c] = previous_v[3 * i + c];
-                        lastb[i] = (REAL)NAN;
-                    }
-                }
-                if (converged || contact || outside || diverged) {
-                    active[i] = 0;
-                    for (int c = 0; c < 3; ++c) moved[3 * i + c] = x[c];
-                    mu[i] = 0;
-                    continue;
-                }
-                any = 1;
-                REAL amount = step * residual / (gsq > tiny ? gsq : tiny), s[3];
-                for (int c = 0; c < 3; ++c) s[c] = amount * g[c];
-                if (limit) {
-                    REAL length = SQRT(s[0] * s[0] + s[1] * s[1] + s[2] * s[2]);
-                    if (length > limit[i]) {
-                        REAL shrink = limit[i] / (length > tiny ? length : tiny);
-                        for (int c = 0; c < 3; ++c) s[c] = s[c] * shrink;
-                    }
-                }
-                for (int c = 0; c < 3; ++c) {
-                    moved[3 * i + c] = x[c] + s[c];
-                    direction[3 * i + c] = d[c];
-                }
-                REAL keep = 1 - absolute;
-                keep = keep < 0 ? 0 : (keep > 1 ? 1 : keep);
-                REAL k2 = keep * keep;                   /* the default exponent 4: no pow call */
-                REAL m = 1 - (exponent == 4 ? k2 * k2 : POW(keep, exponent));
-                mu[i] = m < 0 ? 0 : (m > 1 ? 1 : m);
             }
             if (it == iterations || !any) break;
             done[b] = it + 1;

@@ -84,9 +84,15 @@ def field_tables(field, dtype: torch.dtype) -> dict:  # noqa: ANN001 - SkinningF
 
 def _posed_table(field, transforms: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:  # noqa: ANN001
     """``(B, F, 16)``: ``A^-1``, ``shift``, the capsule sphere's middle and squared reach
-    (:meth:`SkinningField._posed_bones`)."""
-    inverse, shift, middle, reach = field._posed_bones(transforms, dtype)
-    return torch.cat([inverse.flatten(-2), shift, middle, (reach * reach)[..., None]], -1)
+    (:meth:`SkinningField._posed_bones`, in C: its dozen small tensor operations took 0.8 ms a
+    frame)."""
+    outer = field.window[1].to(dtype) * field.radius.to(dtype)
+    table, bad = _kernels.posed_table(
+        transforms.to(dtype), field.bones, field.seg_start, field.seg_end, outer
+    )
+    if bad:  # a singular or non-finite block: the PyTorch path names it
+        field._posed_bones(transforms, dtype)
+    return table
 
 
 class FusedField:
