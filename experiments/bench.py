@@ -405,7 +405,7 @@ def implicit(args: argparse.Namespace) -> list[dict]:
     if not args.quick and os.path.exists(_IMPLICIT_MODEL):
         fns, row = _implicit_character(_IMPLICIT_MODEL)
         with torch.no_grad():
-            medians = round_robin(fns, max(2, args.rounds // 3), args.min_sample)
+            medians = round_robin(fns, args.rounds, args.min_sample)
         row["median_s"] = {name: s.median for name, s in medians.items()}
         rows.append(row)
         print(
@@ -416,7 +416,7 @@ def implicit(args: argparse.Namespace) -> list[dict]:
     for rings, segments, bones in sizes:
         fns, row = _implicit_variants(rings, segments, bones)
         with torch.no_grad():
-            medians = round_robin(fns, max(2, args.rounds // 3), args.min_sample)
+            medians = round_robin(fns, args.rounds, args.min_sample)
         row["median_s"] = {name: s.median for name, s in medians.items()}
         rows.append(row)
         ms = {name: f"{t * 1e3:.1f} ms" for name, t in row["median_s"].items()}

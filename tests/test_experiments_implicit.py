@@ -67,3 +67,23 @@ def test_implicit_models_quick(tmp_path: Path) -> None:
         before, after = arm["residual"][base], arm["residual"][f"IS/{base}"]
         assert all(a < b for a, b in zip(after, before, strict=True))
     assert arm["fit_time_s"] > 0
+
+
+def test_field_bounds_quick(tmp_path: Path) -> None:
+    """The bounds' margins cover what a finer lattice finds on the bench's tube."""
+    pytest.importorskip("matplotlib")
+    pytest.importorskip("trimesh")
+    out = tmp_path / "field_bounds.json"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "experiments" / "field_bounds.py"), "--quick",
+         "--out-json", str(out)],
+        cwd=tmp_path, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    payload = json.loads(out.read_text())
+    assert payload["meta"]["experiment"] == "field_bounds"
+    (row,) = payload["rows"]
+    assert row["fine_lattice"] > payload["lattice"]
+    assert 1 <= row["lipschitz_ratio"] < payload["lipschitz_margin"]
+    assert 1 <= row["rounding_ratio"] < payload["rounding_margin"]
+    assert 0 < row["largest_float32_error"] < 1e-3

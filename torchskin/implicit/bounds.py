@@ -25,12 +25,12 @@ from .fields import _segment_distance, _window, compact_map
 __all__ = ["field_lipschitz", "field_rounding"]
 
 # The lattice (points per axis) and the factors on its sampled maxima. On the fields of the
-# shared models and the bench tubes a 96^3 lattice finds at most 1.2x the largest gradient of
-# this one; the rounding error, erratic from point to point, moved by up to 1.5x between
-# lattices of 12, 20 and 32.
+# shared models and the bench tubes a 96^3 lattice (64^3 for MakeHuman) finds at most 1.11x
+# the largest gradient of this one, and up to 2.7x its largest rounding error, which is
+# erratic from point to point (experiments/results/field_bounds.json).
 _LATTICE = 20
 _LIPSCHITZ_MARGIN = 1.5
-_ROUNDING_MARGIN = 3.0
+_ROUNDING_MARGIN = 8.0
 
 
 def _lattice(field, rows: torch.Tensor) -> tuple[torch.Tensor, ...]:  # noqa: ANN001
