@@ -180,7 +180,10 @@ def _evaluate_active(
     if active_count == count:
         f, g = field(vertices)
         return f.to(vertices.dtype), g.to(vertices.dtype), active
-    order = torch.argsort((~active).to(torch.int8), dim=-1, stable=True)[:, :active_count]
+    if batch == 1:  # one pose: its active indices directly (the sort cost 0.6 ms at 30k)
+        order = active[0].nonzero().T
+    else:
+        order = torch.argsort((~active).to(torch.int8), dim=-1, stable=True)[:, :active_count]
     points = vertices.gather(1, order.unsqueeze(-1).expand(-1, -1, 3))
     f, g = field(points)
     values = values.scatter(1, order, f.to(vertices.dtype))
@@ -341,7 +344,7 @@ def project_to_iso(
     rings_t = None if rings is None else rings.to(device=device, dtype=dtype)
     with torch.no_grad():
         iso = iso.to(dtype).expand(vertices.shape[:2])
-        v = torch.where(torch.isfinite(vertices), vertices, fallback).clone()
+        v = torch.where(torch.isfinite(vertices), vertices, fallback)  # a new tensor
         loop = getattr(field, "loop", None)  # a fused loop (torchskin.implicit.fused)
         if loop is not None:
             v, status, initial_residual, last, done = loop(v, iso, opts, rings_t, normals, max_step)
