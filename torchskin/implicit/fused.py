@@ -5,10 +5,12 @@ of transforms. Called on points it returns the composed value and gradient, like
 ``field.evaluate(points, transforms)``; its :meth:`FusedField.loop` runs the iteration loop of
 :func:`~torchskin.implicit.projection.project_to_iso` (Newton steps, stopping rules, contact
 rollback, relaxation) in one call of ``torchskin/_kernels/implicit.c``, so a frame costs no
-Python per iteration. Both are exact replacements of the PyTorch path (same formulas, round-off
-apart; ``tests/test_kernels_implicit.py``) and are used only where that holds: CPU tensors of
-float32 or float64, no gradient wanted, every joint operator ``max`` (the default; the other
-operators take the PyTorch path), the kernels enabled (:func:`torchskin._kernels.use_kernels`).
+Python per iteration; it skips the fields that provably cannot win at a vertex
+(:mod:`~torchskin.implicit.bounds`), with the same result. Both are exact replacements of the
+PyTorch path (same formulas, round-off apart; ``tests/test_kernels_implicit.py``) and are used
+only where that holds: CPU tensors of float32 or float64, no gradient wanted, every joint
+operator ``max`` (the default; the other operators take the PyTorch path), the kernels enabled
+(:func:`torchskin._kernels.use_kernels`).
 """
 
 from __future__ import annotations
@@ -90,8 +92,9 @@ def _posed_table(field, transforms: torch.Tensor, dtype: torch.dtype) -> torch.T
     table, bad = _kernels.posed_table(
         transforms.to(dtype), field.bones, field.seg_start, field.seg_end, outer
     )
-    if bad:  # a singular or non-finite block: the PyTorch path names it
-        field._posed_bones(transforms, dtype)
+    if bad:  # a singular or non-finite block: the PyTorch path names it (or inverts it)
+        inverse, shift, middle, reach = field._posed_bones(transforms, dtype)
+        table = torch.cat([inverse.flatten(-2), shift, middle, (reach * reach)[..., None]], -1)
     return table
 
 
