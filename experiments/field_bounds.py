@@ -82,8 +82,9 @@ def _sampled(field, lattice: int) -> tuple[torch.Tensor, torch.Tensor]:  # noqa:
     saved = bounds._LATTICE
     bounds._LATTICE = lattice
     try:
-        lipschitz = bounds.field_lipschitz(field) / bounds._LIPSCHITZ_MARGIN
-        rounding = bounds.field_rounding(field, torch.float32) / bounds._ROUNDING_MARGIN
+        lipschitz, rounding = bounds.field_bounds(field, torch.float32)
+        lipschitz = lipschitz / bounds._LIPSCHITZ_MARGIN
+        rounding = rounding / bounds._ROUNDING_MARGIN
     finally:
         bounds._LATTICE = saved
     return lipschitz, rounding

@@ -22,7 +22,7 @@ import torch
 
 from .fields import _segment_distance, _window, compact_map
 
-__all__ = ["field_lipschitz", "field_rounding"]
+__all__ = ["field_bounds", "field_lipschitz", "field_rounding"]
 
 # The lattice (points per axis) and the factors on its sampled maxima. On the fields of the
 # shared models and the bench tubes a 96^3 lattice (64^3 for MakeHuman) finds at most 1.11x
@@ -52,6 +52,12 @@ def _lattice(field, rows: torch.Tensor) -> tuple[torch.Tensor, ...]:  # noqa: AN
 
 
 @torch.no_grad()
+def field_bounds(field, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:  # noqa: ANN001
+    """``(field_lipschitz(field), field_rounding(field, dtype))`` from one lattice (what the
+    fused tables take: the lattice's elementwise work costs more than its HRBF sums)."""
+    return _bounds(field, dtype)
+
+
 def field_lipschitz(field) -> torch.Tensor:  # noqa: ANN001 - SkinningField
     """``(F,)`` float64 bounds of ``|grad f_k|`` in each field's rest frame.
 
@@ -64,45 +70,44 @@ def field_lipschitz(field) -> torch.Tensor:  # noqa: ANN001 - SkinningField
 
     The loop multiplies it by a bound of ``||A^-1||`` for each pose's posed frame.
     """
-    dtype = torch.float64
-    radius = field.radius.to(dtype)
-    span = (field.window.to(dtype)[1] - field.window.to(dtype)[0]) * radius
-    bounds = torch.zeros(field.num_fields, dtype=dtype)
-    exact = field.grid_index < 0
-    if bool(exact.any()):
-        rows = exact.nonzero().squeeze(1)
-        _, q, w, w_slope = _lattice(field, rows)
-        h, grad_h = field._hrbf(q.to(field.centers.dtype), rows)
-        h = h.to(dtype) * field.scale.to(dtype)[rows, None]
-        tf, tf_slope = compact_map(h, radius[rows, None])
-        sample = tf_slope.abs() * w * grad_h.to(dtype).norm(dim=-1) + tf * w_slope.abs()
-        bounds[rows] = _LIPSCHITZ_MARGIN * sample.amax(1)
-    if bool((~exact).any()):
-        rows = (~exact).nonzero().squeeze(1)
-        grids = field.grid_values.to(dtype)[field.grid_index[rows], 0]  # (F', n, n, n) h
-        spacing = (field.grid_hi - field.grid_lo).to(dtype)[rows] / (grids.shape[-1] - 1)
-        steps = [grids.diff(dim=1 + c).abs().flatten(1).amax(1) / spacing[:, c] for c in range(3)]
-        grad_h = torch.stack(steps, -1).norm(dim=-1)
-        bounds[rows] = 15 / (16 * radius[rows]) * grad_h + 15 / (8 * span[rows])
-    return bounds
+    return field_bounds(field, torch.float64)[0]
 
 
-@torch.no_grad()
 def field_rounding(field, dtype: torch.dtype) -> torch.Tensor:  # noqa: ANN001 - SkinningField
     """``(F,)`` float64 bounds of how far two evaluations of ``f_k`` in ``dtype`` can differ from
     what the exact values allow: twice the largest ``|f_k - f_k^(float64)|`` on the lattice with
     the HRBF (or grid) in float32, times a margin, and for float64 that scaled by the ratio of
     the two machine epsilons. At least 64 epsilons of ``dtype``."""
-    if field.num_fields == 0:
-        return torch.zeros(0, dtype=torch.float64)
-    rows = torch.arange(field.num_fields)
-    _, q, w, _ = _lattice(field, rows)
-    scale, radius = field.scale.double()[:, None], field.radius.double()[:, None]
-    exact, _ = field._hrbf(q, None)
+    return field_bounds(field, dtype)[1]
+
+
+def _bounds(field, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:  # noqa: ANN001
+    """:func:`field_bounds` (see :func:`field_lipschitz` and :func:`field_rounding`)."""
+    double = torch.float64
+    count = field.num_fields
+    lipschitz = torch.zeros(count, dtype=double)
+    rounding = torch.zeros(count, dtype=double)
+    if count == 0:
+        return lipschitz, rounding
+    radius, scale = field.radius.to(double), field.scale.to(double)
+    _, q, w, w_slope = _lattice(field, torch.arange(count))
+    h, grad_h = field._hrbf(q, None)  # exact fields: the HRBF; gridded ones: the grid
+    h = h.to(double) * scale[:, None]
+    tf, tf_slope = compact_map(h, radius[:, None])
+    sample = tf_slope.abs() * w * grad_h.to(double).norm(dim=-1) + tf * w_slope.abs()
+    lipschitz = _LIPSCHITZ_MARGIN * sample.amax(1)
+    gridded = field.grid_index >= 0
+    if bool(gridded.any()):  # the bound of the trilinear interpolation instead
+        rows = gridded.nonzero().squeeze(1)
+        grids = field.grid_values.to(double)[field.grid_index[rows], 0]  # (F', n, n, n) h
+        spacing = (field.grid_hi - field.grid_lo).to(double)[rows] / (grids.shape[-1] - 1)
+        steps = [grids.diff(dim=1 + c).abs().flatten(1).amax(1) / spacing[:, c] for c in range(3)]
+        span = (field.window.to(double)[1] - field.window.to(double)[0]) * radius[rows]
+        grad_grid = torch.stack(steps, -1).norm(dim=-1)
+        lipschitz[rows] = 15 / (16 * radius[rows]) * grad_grid + 15 / (8 * span)
     single, _ = field._hrbf(q.float(), None)
-    f_exact, _ = compact_map(exact.double() * scale, radius)
-    f_single, _ = compact_map(single.double() * scale, radius)
-    error = 2 * _ROUNDING_MARGIN * ((f_single - f_exact).abs() * w).amax(1)
+    f_single, _ = compact_map(single.to(double) * scale[:, None], radius[:, None])
+    error = 2 * _ROUNDING_MARGIN * ((f_single - tf).abs() * w).amax(1)
     if dtype == torch.float64:
         error = error * (torch.finfo(torch.float64).eps / torch.finfo(torch.float32).eps)
-    return error.clamp_min(64 * torch.finfo(dtype).eps)
+    return lipschitz, error.clamp_min(64 * torch.finfo(dtype).eps)

@@ -45,7 +45,7 @@ def field_tables(field, dtype: torch.dtype) -> dict:  # noqa: ANN001 - SkinningF
         if same and built_versions == versions:
             return tables
 
-    from .bounds import field_lipschitz, field_rounding  # bounds -> fields -> this module
+    from .bounds import field_bounds  # bounds -> fields -> this module
 
     def cast(name: str) -> torch.Tensor:
         return getattr(field, name).to(dtype)
@@ -62,8 +62,7 @@ def field_tables(field, dtype: torch.dtype) -> dict:  # noqa: ANN001 - SkinningF
             cast("scale")[:, None],
             cast("grid_lo"),
             cast("grid_hi"),
-            field_lipschitz(field).to(dtype)[:, None],
-            field_rounding(field, dtype).to(dtype)[:, None],
+            *(bound.to(dtype)[:, None] for bound in field_bounds(field, dtype)),
         ],
         dim=1,
     ).contiguous()
