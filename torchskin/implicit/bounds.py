@@ -33,22 +33,22 @@ _LIPSCHITZ_MARGIN = 1.5
 _ROUNDING_MARGIN = 8.0
 
 
-def _lattice(field, rows: torch.Tensor) -> tuple[torch.Tensor, ...]:  # noqa: ANN001
-    """Rest points ``y (F', M, 3)`` on each field's capsule box, their unit coordinates ``q``,
-    and the window ``(w, w')`` there, float64."""
+def _lattice(field) -> tuple[torch.Tensor, ...]:  # noqa: ANN001
+    """The unit coordinates ``q (F, M, 3)`` of rest points on each field's capsule box, and
+    the window ``(w, w')`` there, float64."""
     dtype = torch.float64
-    start, end = field.seg_start.to(dtype)[rows], field.seg_end.to(dtype)[rows]
-    radius = field.radius.to(dtype)[rows]
+    start, end = field.seg_start.to(dtype), field.seg_end.to(dtype)
+    radius = field.radius.to(dtype)
     inner, outer = field.window.to(dtype)[0] * radius, field.window.to(dtype)[1] * radius
     lo = torch.minimum(start, end) - outer[:, None]
     hi = torch.maximum(start, end) + outer[:, None]
     t = torch.linspace(0, 1, _LATTICE, dtype=dtype)
     unit = torch.stack(torch.meshgrid(t, t, t, indexing="ij"), -1).reshape(-1, 3)
     y = lo[:, None] + unit * (hi - lo)[:, None]
-    q = (y - field.offset.to(dtype)[rows, None]) / field.scale.to(dtype)[rows, None, None]
+    q = (y - field.offset.to(dtype)[:, None]) / field.scale.to(dtype)[:, None, None]
     dist, _ = _segment_distance(y, start[:, None], end[:, None])
     w, w_slope = _window(dist, inner[:, None], outer[:, None])
-    return y, q, w, w_slope
+    return q, w, w_slope
 
 
 @torch.no_grad()
@@ -90,7 +90,7 @@ def _bounds(field, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:  # 
     if count == 0:
         return lipschitz, rounding
     radius, scale = field.radius.to(double), field.scale.to(double)
-    _, q, w, w_slope = _lattice(field, torch.arange(count))
+    q, w, w_slope = _lattice(field)
     h, grad_h = field._hrbf(q, None)  # exact fields: the HRBF; gridded ones: the grid
     h = h.to(double) * scale[:, None]
     tf, tf_slope = compact_map(h, radius[:, None])

@@ -108,7 +108,7 @@ class FusedField:
         self.dtype = dtype
         self.tables = field_tables(field, dtype)
         self.posed = _posed_table(field, transforms, dtype).contiguous()
-        # The loop's Lipschitz bounds (field_lipschitz); False visits every field every time,
+        # The loop's field bounds (torchskin.implicit.bounds); False visits every field each time,
         # with the same result: for tests.
         self.bounds = True
 

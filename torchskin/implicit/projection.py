@@ -167,9 +167,9 @@ def _evaluate_active(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Field values and gradients at the active vertices, scattered into ``(B, V)`` arrays.
 
-    The active vertices of each pose are gathered first (a stable sort puts them in front), so
-    the field sees ``(B, P, 3)`` with ``P`` the largest active count; the padding rows evaluate
-    inactive vertices and are ignored.
+    The active vertices of each pose are gathered first (a stable sort puts them in front; one
+    pose takes its active indices directly), so the field sees ``(B, P, 3)`` with ``P`` the
+    largest active count; the padding rows evaluate inactive vertices and are ignored.
     """
     batch, count, _ = vertices.shape
     active_count = int(active.sum(-1).max()) if active.numel() else 0
