@@ -124,6 +124,30 @@ def test_dqs_kernel_matches_torch_path(pivot: str, poses: int, dtype, generator)
     assert_close(fused, reference)
 
 
+@pytest.mark.parametrize("rigid", [True, False])
+@pytest.mark.parametrize("pivot", ["first", "running"])
+def test_dqs_kernel_one_call_for_few_poses(rigid: bool, pivot: str, dtype, generator) -> None:
+    """Below four poses the bone terms and the blend run in one C call, which picks the rigid
+    blend itself: the same numbers as the two calls with the terms passed in."""
+    verts, weights, indices = _rig(97, 6, 4, dtype, generator)
+    if rigid:
+        transforms = random_rigid(3, 6, dtype=dtype, generator=generator)
+    else:
+        transforms = _odd_transforms(3, 6, dtype, generator)
+    real, dual, is_rigid = _kernels.dqs_bone_terms(transforms)
+    assert is_rigid == rigid
+    pivots = None if pivot == "running" else indices[:, 0]  # "first": the first influence
+    eps = 1e-12
+    one_call = _kernels.dqs_forward(verts, weights, indices, pivots, transforms, eps)
+    two_calls = _kernels.dqs_forward(
+        verts, weights, indices, pivots, None, eps, terms=(real, dual), rigid=is_rigid
+    )
+    assert torch.equal(one_call, two_calls)
+    with _kernels.use_kernels(False):
+        reference = dual_quaternion_skinning(verts, weights, transforms, indices, pivot=pivot)
+    assert_close(one_call, reference, **({"atol": 1e-4} if dtype == torch.float32 else {}))
+
+
 def test_dqs_kernel_nonrigid_blender_rule(generator) -> None:
     dtype = torch.float64
     verts, weights, indices = _rig(120, 5, 3, dtype, generator)

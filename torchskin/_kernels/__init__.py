@@ -167,6 +167,10 @@ def _declare(library: ctypes.CDLL) -> None:
         getattr(library, f"dqs_forward_few_rigid_{suffix}").argtypes = getattr(
             library, f"dqs_forward_few_{suffix}"
         ).argtypes
+        getattr(library, f"dqs_forward_few_auto_{suffix}").argtypes = (
+            [i64] * 4 + [ptr] * 4 + [cint] + [ptr] + [real, ctypes.c_double] + [ptr] + [cint]
+        )
+        getattr(library, f"dqs_forward_few_auto_{suffix}").restype = cint
         kinds = (
             "lbs_forward",
             "lbs_forward_few",
@@ -470,10 +474,25 @@ def dqs_forward(
     # Every tensor whose pointer goes to C is held by a name until the call returns: a temporary
     # (x.contiguous().data_ptr()) would be freed before the kernel reads it.
     few = poses < _FEW_POSES
+    verts, weights = verts.contiguous(), weights.contiguous()
+    indices = indices.long().contiguous()
+    running = pivots is None
+    pivots = indices[:, 0].contiguous() if running else pivots.long().contiguous()
+    out = _empty_output((poses, count, 3), verts.dtype)
+    if terms is None and few:  # bone terms and blend in one call (a third of one pose's time)
+        transforms = transforms.contiguous()
+        code = getattr(library, f"dqs_forward_few_auto_{suffix}")(
+            count, k, joints, poses, verts.data_ptr(), weights.data_ptr(), indices.data_ptr(),
+            pivots.data_ptr(), int(running), transforms.data_ptr(), eps, float(_RIGID_ROUNDING),
+            out.data_ptr(), _threads(count * k * poses * 28),
+        )  # fmt: skip
+        if code != 0:
+            raise MemoryError("dqs_forward: out of memory for the bone terms")
+        return out
     width = _pose_width(poses, _DQS_POSE_BLOCK)
     kernel = "dqs_forward_few" if few else "dqs_forward"
     if terms is None:
-        real_t, dual_t, rigid = dqs_bone_terms(transforms, None if few else width)
+        real_t, dual_t, rigid = dqs_bone_terms(transforms, width)
     elif few:
         real_t, dual_t = terms[0].contiguous(), terms[1].contiguous()
     else:
@@ -481,11 +500,6 @@ def dqs_forward(
     if rigid:  # rotations to rounding (A - R ~ 0): G_j is its translation column, 4 of 16
         dual_t = (dual_t[:, :, 3::4] if few else dual_t[:, :, 3::4, :]).contiguous()
         kernel = "dqs_forward_few_rigid" if few else "dqs_forward_rigid"
-    verts, weights = verts.contiguous(), weights.contiguous()
-    indices = indices.long().contiguous()
-    running = pivots is None
-    pivots = indices[:, 0].contiguous() if running else pivots.long().contiguous()
-    out = _empty_output((poses, count, 3), verts.dtype)
     dims = (count, k, joints, poses) + (() if few else (width,))
     getattr(library, f"{kernel}_{suffix}")(
         *dims,

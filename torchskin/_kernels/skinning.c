@@ -717,6 +717,37 @@ double NAME(int64_t B, int64_t J, int64_t pw, const REAL *transforms, REAL *real
 BONE_TERMS(dqs_bone_terms_f32, float)
 BONE_TERMS(dqs_bone_terms_f64, double)
 
+/* DQS of few poses from the transforms (B, J, 4, 4) in one call: the bone terms (dqs_bone_terms,
+ * pose-major) into a work buffer, then dqs_forward_few, or dqs_forward_few_rigid when every
+ * bone is a rotation to within rigid_rounding epsilons (the Python path's test). One pose of a
+ * 24-joint rig spent a third of its time in the two calls, two zeroed buffers and the slice of
+ * translation columns that this replaces. Returns 0, or -1 when out of memory (nothing written). */
+#define DQS_FORWARD_FEW_AUTO(NAME, REAL, SUFFIX)                                                  \
+int NAME(int64_t V, int64_t K, int64_t J, int64_t B, const REAL *rest, const REAL *weights,       \
+         const int64_t *indices, const int64_t *pivots, int running, const REAL *transforms,      \
+         REAL eps, double rigid_rounding, REAL *out, int threads)                                 \
+{                                                                                                 \
+    REAL *real = (REAL *)malloc(sizeof(REAL) * (size_t)(20 * B * J + 1));                         \
+    if (!real) return -1;                                                                         \
+    REAL *dual = real + 4 * B * J;                                                                \
+    double offset = dqs_bone_terms_##SUFFIX(B, J, 1, transforms, real, dual, 1, 1);               \
+    if (offset <= rigid_rounding * EPSILON_OF(REAL)) {                                            \
+        /* G_j is its translation column: entries 3, 7, 11, 15, packed in place */               \
+        for (int64_t bj = 0; bj < B * J; ++bj)                                                    \
+            for (int c = 0; c < 4; ++c) dual[4 * bj + c] = dual[16 * bj + 4 * c + 3];             \
+        dqs_forward_few_rigid_##SUFFIX(V, K, J, B, rest, weights, indices, pivots, running, real, \
+                                       dual, eps, out, threads);                                  \
+    } else {                                                                                      \
+        dqs_forward_few_##SUFFIX(V, K, J, B, rest, weights, indices, pivots, running, real, dual, \
+                                 eps, out, threads);                                              \
+    }                                                                                             \
+    free(real);                                                                                   \
+    return 0;                                                                                     \
+}
+
+DQS_FORWARD_FEW_AUTO(dqs_forward_few_auto_f32, float, f32)
+DQS_FORWARD_FEW_AUTO(dqs_forward_few_auto_f64, double, f64)
+
 /* The backward of bone_terms_one (torchskin.functional.dqs._BoneTerms, whose docstring derives
  * it): transform m (4x4 row-major), its quaternion q, the gradients of q (gq, or NULL) and of
  * G (gg 16, or NULL); writes the gradient of m (16; the bottom row 0). With R = R(q):
