@@ -33,6 +33,14 @@
  *   PyTorch path's pre-filter; the lanes here run the exact capsule test on every bone). */
 #define FIELD_PARAMS 21
 #define POSED_PARAMS 16
+#if defined(__GNUC__)
+#define ALWAYS_INLINE static inline __attribute__((always_inline))
+#else
+#define ALWAYS_INLINE static inline
+#endif
+/* Below this many active vertices an iteration of implicit_project runs on one thread: the last
+ * iterations hold a few stragglers, whose blocks cost less than a fork and join. */
+#define SERIAL_TAIL 128
 /* The most (vertex, field) bounds implicit_project keeps (256 MB of float32); beyond, none. */
 #define MAX_BOUNDS ((size_t)1 << 26)
 

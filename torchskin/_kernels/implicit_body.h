@@ -106,8 +106,10 @@ typedef struct {
 
 /* One bone k at the lanes where cand_in: the capsule and window, then its HRBF (or grid) where it
  * can still win; merged into best, arg (the winning field) and the gradient b*. With bounds,
- * lanes whose bound cannot reach their best skip the bone, and the bounds are tightened. */
-static inline void SFX(visit_bone)(const SFX(Field) *fd, const SFX(Bounds) *bd, int64_t b,
+ * lanes whose bound cannot reach their best skip the bone, and the bounds are tightened.
+ * Inlined into field_block's two call sites: as a call it cost 5-8% of the loop (21 calls per
+ * block on the bench's tube). */
+ALWAYS_INLINE void SFX(visit_bone)(const SFX(Field) *fd, const SFX(Bounds) *bd, int64_t b,
                                    int64_t k, int n, const REAL *x, const REAL *y, const REAL *z,
                                    const REAL *centre, REAL spread, const int32_t *cand_in,
                                    REAL *best, int32_t *arg, REAL *bx, REAL *by, REAL *bz,
@@ -176,10 +178,15 @@ static inline void SFX(visit_bone)(const SFX(Field) *fd, const SFX(Bounds) *bd, 
         qz[l] = (yz - p[11]) * inv_scale;
     }
     any = 0;
+    const REAL outer = p[8];
+    const int32_t field = (int32_t)k;
+#pragma omp simd reduction(| : any)
     for (int l = 0; l < L; ++l) {
-        inside[l] = dist_[l] < p[8];
-        /* inside, and able to win: a field's value is at most its window value */
-        need[l] = cand[l] && inside[l] && (wv[l] > best[l] || (wv[l] == best[l] && k < arg[l]));
+        inside[l] = dist_[l] < outer;
+        /* inside, and able to win: a field's value is at most its window value (& rather
+         * than &&, which kept the loop scalar) */
+        int wins = (wv[l] > best[l]) | ((wv[l] == best[l]) & (field < arg[l]));
+        need[l] = cand[l] & inside[l] & wins;
         any |= need[l];
     }
     /* Bounds pass through the exact values: an evaluated one is within p[20] (the rounding of
@@ -319,8 +326,12 @@ static void SFX(field_block)(const SFX(Field) *fd, const SFX(Bounds) *bd, int64_
                                 arg, bx, by, bz, nan_);
             }
         }
+        const int32_t *lead = bd ? bd->lead : NULL;
         for (int64_t k = 0; k < fd->F; ++k) {
-            for (int l = 0; l < L; ++l) cand[l] = l < n && !(bd && bd->lead[l] == k);
+            if (lead)  /* each lane's previous winner was visited above */
+                for (int l = 0; l < L; ++l) cand[l] = (l < n) & (lead[l] != (int32_t)k);
+            else
+                for (int l = 0; l < L; ++l) cand[l] = l < n;
             SFX(visit_bone)(fd, bd, b, k, n, x, y, z, centre, spread, cand, best, arg, bx, by,
                             bz, nan_);
         }
@@ -615,7 +626,8 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
             /* ... then each one classified and stepped (classify) by the thread that evaluated
              * it: one pass and one barrier less per iteration */
             const int64_t groups = (count + POINT_BLOCK - 1) / POINT_BLOCK;
-#pragma omp parallel for schedule(dynamic, 4) reduction(|| : any) num_threads(threads) if (threads > 1)
+#pragma omp parallel for schedule(dynamic, 4) reduction(|| : any) num_threads(threads) \
+    if (threads > 1 && count >= SERIAL_TAIL)
             for (int64_t group = 0; group < groups; ++group) {
                 const int64_t first = group * POINT_BLOCK;
                 const int m = (int)(count - first < POINT_BLOCK ? count - first : POINT_BLOCK);
@@ -648,7 +660,8 @@ int SFX(implicit_project)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
             if (it == iterations || !any) break;
             done[b] = it + 1;
             /* Jacobi tangential relaxation from the stepped mesh (mesh_ops.relax_tangential). */
-#pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
+#pragma omp parallel for schedule(static) num_threads(threads) \
+    if (threads > 1 && count >= SERIAL_TAIL)
             for (int64_t t = 0; t < count; ++t) {
                 const int64_t i = listed[t];
                 if (!active[i]) continue;
