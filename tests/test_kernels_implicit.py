@@ -349,6 +349,30 @@ def test_nan_and_far_points_match_pytorch_and_never_give_nan(rig) -> None:  # no
     assert torch.equal(result.status, plain.status)
 
 
+@pytest.mark.parametrize("smoothing", [1, 0])
+def test_fused_finish_equals_pytorch_with_fallbacks(rig, smoothing: int) -> None:  # noqa: ANN001
+    """After the loop (C, FusedField.finish): the flagged vertices take their fallback, the band
+    is smoothed and the moved vertices are evaluated again, as in the PyTorch path; here the
+    start differs from the fallback (tracking) and two vertices start far outside every field."""
+    rig_, weights, indices = rig
+    transforms = _bend(POSES)
+    base = linear_blend_skinning(rig_.rest.double(), weights.double(), transforms, indices)
+    start = base[:, rig_.first] * 1.01
+    start[:, 3] = 50.0
+    start[1, 7] = math.nan
+    options = {"start": start, "smoothing": smoothing}
+    v1, r1 = implicit_skinning(rig_, base, transforms, **options)
+    with _kernels.use_kernels(False):
+        v2, r2 = implicit_skinning(rig_, base, transforms, **options)
+    assert int(r1.status[0, 3]) == OUTSIDE and int(r1.status[1, 3]) == OUTSIDE
+    assert torch.equal(r1.status, r2.status)
+    assert torch.equal(r1.vertices[:, 3], base[:, rig_.first[3]])  # its fallback
+    torch.testing.assert_close(v1, v2, rtol=0, atol=1e-11)
+    torch.testing.assert_close(r1.residual, r2.residual, rtol=0, atol=1e-11)
+    torch.testing.assert_close(r1.band, r2.band, rtol=0, atol=1e-12)
+    assert (float(r1.band.max()) > 0) == (smoothing > 0)
+
+
 def test_fused_smoothing_equals_pytorch(rig) -> None:  # noqa: ANN001
     rings = rig[0].rings
     g = torch.Generator().manual_seed(1)

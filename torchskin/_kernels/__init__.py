@@ -192,6 +192,10 @@ def _declare(library: ctypes.CDLL) -> None:
             [i64] * 5 + [ptr] * 6 + [real] + [ptr] * 14 + [cint]
         )
         getattr(library, f"implicit_project_{suffix}").restype = cint
+        getattr(library, f"implicit_finish_{suffix}").argtypes = (
+            [i64] * 5 + [ptr] * 6 + [real] * 2 + [ptr] * 8 + [i64] * 2 + [ptr] * 2 + [cint]
+        )
+        getattr(library, f"implicit_finish_{suffix}").restype = cint
         getattr(library, f"posed_table_{suffix}").argtypes = [i64] * 3 + [ptr] * 6
         getattr(library, f"posed_table_{suffix}").restype = i64
         getattr(library, f"smooth_contacts_{suffix}").argtypes = (
@@ -936,6 +940,60 @@ def implicit_project(
     if code != 0:
         raise MemoryError("implicit_project: out of memory for the work buffers")
     return v, status, initial, last, int(done.max()) if batch else 0
+
+
+def implicit_finish(
+    vertices: torch.Tensor,
+    fallback: torch.Tensor,
+    status: torch.Tensor,
+    iso: torch.Tensor,
+    last: torch.Tensor,
+    tables: dict,
+    posed: torch.Tensor,
+    rings,  # noqa: ANN001 - RestNeighbourhood or None
+    diffusion: int,
+    passes: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """What :func:`torchskin.implicit.projection.project_to_iso` does after its loop, for a field
+    of :func:`implicit_field`, in one call: ``(vertices (B, V, 3), band (B, V), residual (B, V))``
+    from the loop's ``vertices`` (overwritten), ``status``, ``last`` values and the ``fallback``
+    positions; ``iso (B, V)``. The flagged vertices take their fallback, the contact band is
+    smoothed (with ``rings`` and ``passes`` > 0), and the field is evaluated again only where a
+    vertex moved since its last evaluation. No autograd."""
+    dtype = vertices.dtype
+    batch, count = vertices.shape[:2]
+    v = vertices.contiguous()
+    fallback = fallback.to(dtype).contiguous()
+    status, iso, last = status.contiguous(), iso.to(dtype).contiguous(), last.contiguous()
+    offsets = neighbours = relaxable = None
+    if rings is not None:
+        offsets, neighbours, _, relaxable = _ring_rows(rings, dtype)
+    band = torch.empty((batch, count), dtype=dtype)
+    residual = torch.empty((batch, count), dtype=dtype)
+    keep = (fallback, status, iso, last, offsets, neighbours, relaxable, posed)
+    code = getattr(_library(), f"implicit_finish_{_suffix(dtype)}")(
+        batch,
+        count,
+        *_field_arguments(tables, posed),
+        tables["tiny"],
+        v.data_ptr(),
+        fallback.data_ptr(),
+        status.data_ptr(),
+        iso.data_ptr(),
+        last.data_ptr(),
+        _pointer(offsets),
+        _pointer(neighbours),
+        _pointer(relaxable),
+        diffusion,
+        passes,
+        band.data_ptr(),
+        residual.data_ptr(),
+        _threads(count * tables["soa"].shape[0] * 64),
+    )
+    del keep
+    if code != 0:
+        raise MemoryError("implicit_finish: out of memory for the work buffers")
+    return v, band, residual
 
 
 def smooth_contacts(

@@ -746,3 +746,86 @@ int SFX(smooth_contacts)(int64_t B, int64_t V, REAL *v, const REAL *contact,
     free(work);
     return 0;
 }
+
+/* projection.py, project_to_iso after its loop, for the fused path, in place on the loop's
+ * result v (B, V, 3): the flagged vertices (status OUTSIDE or DIVERGED) take their fallback
+ * position (B, V, 3); with rings (offsets not NULL) and passes > 0 the contact band is smoothed
+ * (smooth_contacts, the flagged vertices frozen), a non-finite smoothed coordinate keeping its
+ * value; the field is evaluated again only at the vertices that moved since their last
+ * evaluation (last (B, V) NaN, flagged, or smoothed), elsewhere last is their value; residual
+ * (B, V) = |iso - f|, inf where f is not finite; band (B, V), 0 without smoothing. The dozen
+ * tensor operations and two calls this replaces took about 1.3 ms of a 7k-vertex frame.
+ * Returns 0, or -1 when out of memory. */
+int SFX(implicit_finish)(int64_t B, int64_t V, int64_t F, int64_t N, int64_t n,
+                         const REAL *params, const REAL *posed, const int64_t *grid_index,
+                         const REAL *soa, const REAL *poly, const REAL *grids, REAL hrbf_tiny,
+                         REAL tiny, REAL *v, const REAL *fallback, const int8_t *status,
+                         const REAL *iso, const REAL *last, const int64_t *offsets,
+                         const int64_t *neighbours, const uint8_t *relaxable, int64_t diffusion,
+                         int64_t passes, REAL *band, REAL *residual, int threads)
+{
+    SFX(Field) fd = SFX(field_data)(F, N, n, params, posed, grid_index, soa, poly, grids,
+                                    hrbf_tiny, tiny);
+    const int smooth = offsets != NULL && passes > 0;
+    REAL *work = (REAL *)malloc(sizeof(REAL) * (size_t)(8 * V + 1));
+    uint8_t *frozen = (uint8_t *)malloc((size_t)V + 1);
+    int64_t *stale = (int64_t *)malloc(sizeof(int64_t) * (size_t)(V + 1));
+    if (!work || !frozen || !stale) {
+        free(work); free(frozen); free(stale);
+        return -1;
+    }
+    REAL *evaluated = work, *smoothed = work + 3 * V, *contact = work + 6 * V;
+    REAL *fresh = work + 7 * V;  /* the field at the stale vertices, in their order */
+    for (int64_t b = 0; b < B; ++b) {
+        REAL *vb = v + 3 * b * V, *bb = band + b * V, *rb = residual + b * V;
+        const REAL *fb = fallback + 3 * b * V, *lb = last + b * V, *ib = iso + b * V;
+        const int8_t *st = status + b * V;
+        for (int64_t i = 0; i < V; ++i) {
+            frozen[i] = st[i] >= OUTSIDE;
+            contact[i] = st[i] == CONTACT;
+            for (int c = 0; c < 3; ++c) {
+                evaluated[3 * i + c] = vb[3 * i + c];
+                if (frozen[i]) vb[3 * i + c] = fb[3 * i + c];
+            }
+        }
+        if (smooth) {
+            memcpy(smoothed, vb, sizeof(REAL) * (size_t)(3 * V));
+            if (SFX(smooth_contacts)(1, V, smoothed, contact, offsets, neighbours, relaxable,
+                                     frozen, diffusion, passes, bb, threads) != 0) {
+                free(work); free(frozen); free(stale);
+                return -1;
+            }
+            for (int64_t e = 0; e < 3 * V; ++e)
+                if (isfinite(smoothed[e])) vb[e] = smoothed[e];
+        } else {
+            for (int64_t i = 0; i < V; ++i) bb[i] = 0;
+        }
+        int64_t count = 0;
+        for (int64_t i = 0; i < V; ++i) {
+            int moved = vb[3 * i] != evaluated[3 * i] || vb[3 * i + 1] != evaluated[3 * i + 1]
+                        || vb[3 * i + 2] != evaluated[3 * i + 2];  /* NaN: moved */
+            if (lb[i] != lb[i] || frozen[i] || moved) stale[count++] = i;
+        }
+        const int64_t groups = (count + POINT_BLOCK - 1) / POINT_BLOCK;
+#pragma omp parallel for schedule(dynamic, 4) num_threads(threads) \
+    if (threads > 1 && count >= SERIAL_TAIL)
+        for (int64_t group = 0; group < groups; ++group) {
+            const int64_t first = group * POINT_BLOCK;
+            const int m = (int)(count - first < POINT_BLOCK ? count - first : POINT_BLOCK);
+            REAL xs[3][POINT_BLOCK], out[4][POINT_BLOCK];
+            for (int l = 0; l < m; ++l)
+                for (int c = 0; c < 3; ++c) xs[c][l] = vb[3 * stale[first + l] + c];
+            SFX(field_block)(&fd, NULL, b, m, xs[0], xs[1], xs[2], out[0], out[1], out[2],
+                             out[3], NULL);
+            for (int l = 0; l < m; ++l) fresh[first + l] = out[0][l];
+        }
+        for (int64_t i = 0; i < V; ++i) rb[i] = lb[i];
+        for (int64_t t = 0; t < count; ++t) rb[stale[t]] = fresh[t];
+        for (int64_t i = 0; i < V; ++i)
+            rb[i] = isfinite(rb[i]) ? fabs(ib[i] - rb[i]) : (REAL)INFINITY;
+    }
+    free(work);
+    free(frozen);
+    free(stale);
+    return 0;
+}

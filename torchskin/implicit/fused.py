@@ -4,13 +4,14 @@
 of transforms. Called on points it returns the composed value and gradient, like
 ``field.evaluate(points, transforms)``; its :meth:`FusedField.loop` runs the iteration loop of
 :func:`~torchskin.implicit.projection.project_to_iso` (Newton steps, stopping rules, contact
-rollback, relaxation) in one call of ``torchskin/_kernels/implicit.c``, so a frame costs no
-Python per iteration; it skips the fields that provably cannot win at a vertex
-(:mod:`~torchskin.implicit.bounds`), with the same result. Both are exact replacements of the
-PyTorch path (same formulas, round-off apart; ``tests/test_kernels_implicit.py``) and are used
-only where that holds: CPU tensors of float32 or float64, no gradient wanted, every joint
-operator ``max`` (the default; the other operators take the PyTorch path), the kernels enabled
-(:func:`torchskin._kernels.use_kernels`).
+rollback, relaxation) in one call of ``torchskin/_kernels/implicit.c``, and
+:meth:`FusedField.finish` the steps after it (fallbacks, contact smoothing, the final residual)
+in another, so a frame costs no Python per iteration; it skips the fields that provably cannot
+win at a vertex (:mod:`~torchskin.implicit.bounds`), with the same result. They are exact
+replacements of the PyTorch path (same formulas, round-off apart;
+``tests/test_kernels_implicit.py``) and are used only where that holds: CPU tensors of float32
+or float64, no gradient wanted, every joint operator ``max`` (the default; the other operators
+take the PyTorch path), the kernels enabled (:func:`torchskin._kernels.use_kernels`).
 """
 
 from __future__ import annotations
@@ -135,6 +136,22 @@ class FusedField:
         return _kernels.implicit_project(
             vertices, iso, self.tables, self.posed, numbers, normals, max_step, rings, mode,
             self.bounds,
+        )  # fmt: skip
+
+    def finish(
+        self,
+        vertices: torch.Tensor,
+        fallback: torch.Tensor,
+        status: torch.Tensor,
+        iso: torch.Tensor,
+        last: torch.Tensor,
+        rings,  # noqa: ANN001 - RestNeighbourhood or None
+        options: dict,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The projection's steps after the loop; see :func:`torchskin._kernels.implicit_finish`."""
+        return _kernels.implicit_finish(
+            vertices, fallback, status, iso, last, self.tables, self.posed, rings,
+            options["diffusion"], options["smoothing"],
         )  # fmt: skip
 
 

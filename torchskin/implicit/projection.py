@@ -294,8 +294,9 @@ def project_to_iso(
     Args:
         field: ``points (B, P, 3) -> (values (B, P), gradients (B, P, 3))`` of the posed,
             composed field (values in [0, 1], larger inside); see :data:`FieldFunction`. A
-            field with a ``loop`` method (:class:`~torchskin.implicit.fused.FusedField`) runs
-            the iteration loop itself, in one fused call.
+            field with ``loop`` and ``finish`` methods
+            (:class:`~torchskin.implicit.fused.FusedField`) runs the iteration loop, and the
+            fallbacks, smoothing and final residual after it, itself, in two fused calls.
         vertices: ``(B, V, 3)`` start positions (LBS/DQS, or carried, see :func:`carry_vertices`).
         iso: ``(V,)`` or ``(B, V)`` rest iso-values.
         rings: the rest one-rings and relaxation weights; None skips relaxation and smoothing.
@@ -345,13 +346,14 @@ def project_to_iso(
     with torch.no_grad():
         iso = iso.to(dtype).expand(vertices.shape[:2])
         v = torch.where(torch.isfinite(vertices), vertices, fallback)  # a new tensor
-        loop = getattr(field, "loop", None)  # a fused loop (torchskin.implicit.fused)
+        loop = getattr(field, "loop", None)  # a fused loop and finish (torchskin.implicit.fused)
         if loop is not None:
             v, status, initial_residual, last, done = loop(v, iso, opts, rings_t, normals, max_step)
-        else:
-            v, status, initial_residual, last, done = _loop(
-                field, v, iso, opts, rings_t, normals, max_step
-            )
+            v, band, final_residual = field.finish(v, fallback, status, iso, last, rings_t, opts)
+            return ProjectionResult(v, status, final_residual, initial_residual, done, band)
+        v, status, initial_residual, last, done = _loop(
+            field, v, iso, opts, rings_t, normals, max_step
+        )
         evaluated = v
         flagged = status >= OUTSIDE
         v = torch.where(flagged.unsqueeze(-1), fallback, v)
