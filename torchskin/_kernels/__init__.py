@@ -64,6 +64,9 @@ _FLAGS = (
     "-fno-math-errno",
     # -std=c11 alone turns contraction off: fused multiply-adds are 1.1-1.2x on the LBS loops.
     "-ffp-contract=fast",
+    # No floating-point traps are ever enabled, and without this GCC keeps every loop with a
+    # comparison (clamps, the DQS sign test) scalar on AVX2: DQS 3x, its backward 2.5x on Zen 3.
+    "-fno-trapping-math",
     "-fopenmp",
     "-shared",
     "-fPIC",

@@ -24,8 +24,8 @@
 
 /* Writing a block's accumulators acc[VB][3][PB] ((vertex, coordinate) rows, pose columns) into
  * out (B, V, 3) is a transpose, and so is reading a gradient the other way. transpose_tiles_*
- * does it for full blocks of float32 in 16x16 AVX-512 register tiles and returns 1; 0 means
- * "use the scalar loop" (double, no AVX-512, partial blocks). */
+ * does it for full blocks of float32 in 16x16 AVX-512 (or 8x8 AVX2) register tiles and returns
+ * 1; 0 means "use the scalar loop" (double, neither instruction set, partial blocks). */
 #if defined(__AVX2__) || defined(__AVX512F__)
 #include <immintrin.h>
 #endif
@@ -73,8 +73,49 @@ static inline int transpose_tiles_f32(const float *src, int64_t src_stride, floa
                               dst + c0 * dst_stride + r0, dst_stride);
     return 1;
 }
+#elif defined(__AVX2__)
+#define TRANSPOSE8_ONLY
 #else
 #define transpose_tiles_f32(src, src_stride, dst, dst_stride, rows, cols) 0
+#endif
+#if defined(__AVX2__)
+/* r[c] lane t <- r[t] lane c: the 8x8 transpose of eight 8-float rows. */
+static inline void transpose8_f32(__m256 r[8])
+{
+    __m256 t[8], u[8];
+    for (int i = 0; i < 4; ++i) {
+        t[2 * i] = _mm256_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+        t[2 * i + 1] = _mm256_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+    }
+    for (int i = 0; i < 2; ++i)
+        for (int h = 0; h < 2; ++h) {
+            u[4 * i + 2 * h] = _mm256_shuffle_ps(t[4 * i + h], t[4 * i + 2 + h], 0x44);
+            u[4 * i + 2 * h + 1] = _mm256_shuffle_ps(t[4 * i + h], t[4 * i + 2 + h], 0xEE);
+        }
+    /* u[0..3]: components 0-3 (low half) / 4-7 (high half) of rows 0-3; u[4..7] of rows 4-7 */
+    for (int c = 0; c < 4; ++c) {
+        r[c] = _mm256_permute2f128_ps(u[c], u[4 + c], 0x20);
+        r[4 + c] = _mm256_permute2f128_ps(u[c], u[4 + c], 0x31);
+    }
+}
+
+#endif
+#ifdef TRANSPOSE8_ONLY
+/* The same with 8x8 tiles of AVX2 registers: LBS at 16 and 128 poses 0.90x the time of the
+ * scalar loop (Zen 3). */
+static inline int transpose_tiles_f32(const float *src, int64_t src_stride, float *dst,
+                                      int64_t dst_stride, int64_t rows, int64_t cols)
+{
+    if (rows % 8 != 0 || cols % 8 != 0) return 0;
+    for (int64_t c0 = 0; c0 < cols; c0 += 8)
+        for (int64_t r0 = 0; r0 < rows; r0 += 8) {
+            __m256 r[8];
+            for (int i = 0; i < 8; ++i) r[i] = _mm256_loadu_ps(src + (r0 + i) * src_stride + c0);
+            transpose8_f32(r);
+            for (int c = 0; c < 8; ++c) _mm256_storeu_ps(dst + (c0 + c) * dst_stride + r0, r[c]);
+        }
+    return 1;
+}
 #endif
 #define transpose_tiles_f64(src, src_stride, dst, dst_stride, rows, cols) 0
 
@@ -182,6 +223,63 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, const REAL *rest, const RE
                            _mm512_castps512_ps128(_mm512_maskz_compress_ps(0x0111, prod)));       \
     }
 LBS_FORWARD_FEW(lbs_forward_few_f32, float, LBS_FEW_VERTEX_AVX512)
+#elif defined(__AVX2__) && defined(__FMA__)
+/* float32 with AVX2: eight vertices at a time. Each blends its 3x4 matrix in one 8-float and one
+ * 4-float register (two fused multiply-adds per influence instead of twelve scalar ones, which
+ * were bound by their loads), then the eight matrices are transposed so that the products with
+ * the rest positions run across lanes (one SMPL pose on one Zen 3 thread: 80 -> 57 us). */
+void lbs_forward_few_f32(int64_t V, int64_t K, int64_t J, int64_t B, const float *rest,
+                         const float *weights, const int64_t *indices, const float *transforms,
+                         float *out, int threads)
+{
+    typedef float Vec8 __attribute__((vector_size(32)));
+    const int64_t groups = (V + 7) / 8;
+    for (int64_t b = 0; b < B; ++b) {
+        const float *pose = transforms + b * J * 16;
+        float *o = out + b * V * 3;
+#pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
+        for (int64_t group = 0; group < groups; ++group) {
+            const int64_t v0 = group * 8, nv = V - v0 < 8 ? V - v0 : 8;
+            __m256 m[8];          /* rows 0 and 1 of each vertex's matrix */
+            __m128 last[8];       /* row 2 */
+            for (int64_t t = 0; t < 8; ++t) {
+                m[t] = _mm256_setzero_ps();
+                last[t] = _mm_setzero_ps();
+                if (t >= nv) continue;
+                const int64_t v = v0 + t;
+                for (int64_t k = 0; k < K; ++k) {
+                    const float *row = pose + indices[v * K + k] * 16;
+                    const float w = weights[v * K + k];
+                    m[t] = _mm256_fmadd_ps(_mm256_set1_ps(w), _mm256_loadu_ps(row), m[t]);
+                    last[t] = _mm_fmadd_ps(_mm_set1_ps(w), _mm_loadu_ps(row + 8), last[t]);
+                }
+            }
+            transpose8_f32(m);  /* m[c] lane t: entry c of vertex t's matrix */
+            __m256 r[4];        /* entries 8-11: a 4x4 transpose in each 128-bit half */
+            for (int c = 0; c < 4; ++c) r[c] = _mm256_set_m128(last[c + 4], last[c]);
+            __m256 lo01 = _mm256_unpacklo_ps(r[0], r[1]), lo23 = _mm256_unpacklo_ps(r[2], r[3]);
+            __m256 hi01 = _mm256_unpackhi_ps(r[0], r[1]), hi23 = _mm256_unpackhi_ps(r[2], r[3]);
+            Vec8 m8 = (Vec8)_mm256_shuffle_ps(lo01, lo23, 0x44);
+            Vec8 m9 = (Vec8)_mm256_shuffle_ps(lo01, lo23, 0xEE);
+            Vec8 m10 = (Vec8)_mm256_shuffle_ps(hi01, hi23, 0x44);
+            Vec8 m11 = (Vec8)_mm256_shuffle_ps(hi01, hi23, 0xEE);
+            float xs[8] = {0}, ys[8] = {0}, zs[8] = {0};
+            for (int64_t t = 0; t < nv; ++t) {
+                xs[t] = rest[3 * (v0 + t)]; ys[t] = rest[3 * (v0 + t) + 1];
+                zs[t] = rest[3 * (v0 + t) + 2];
+            }
+            Vec8 x = (Vec8)_mm256_loadu_ps(xs), y = (Vec8)_mm256_loadu_ps(ys);
+            Vec8 z = (Vec8)_mm256_loadu_ps(zs);
+            Vec8 px = (Vec8)m[0] * x + (Vec8)m[1] * y + (Vec8)m[2] * z + (Vec8)m[3];
+            Vec8 py = (Vec8)m[4] * x + (Vec8)m[5] * y + (Vec8)m[6] * z + (Vec8)m[7];
+            Vec8 pz = m8 * x + m9 * y + m10 * z + m11;
+            for (int64_t t = 0; t < nv; ++t) {
+                float *p = o + 3 * (v0 + t);
+                p[0] = px[t]; p[1] = py[t]; p[2] = pz[t];
+            }
+        }
+    }
+}
 #else
 LBS_FORWARD_FEW(lbs_forward_few_f32, float, LBS_FEW_VERTEX(float))
 #endif
@@ -494,26 +592,6 @@ DQS_FORWARD_FEW(dqs_forward_few_f64, double, 0)
 DQS_FORWARD_FEW(dqs_forward_few_rigid_scalar_f32, float, 1)
 #if defined(__AVX2__) && defined(__FMA__)
 typedef float Vec8f __attribute__((vector_size(32)));
-
-/* r[c] lane t <- r[t] lane c: the 8x8 transpose of eight 8-float rows. */
-static inline void transpose8_f32(__m256 r[8])
-{
-    __m256 t[8], u[8];
-    for (int i = 0; i < 4; ++i) {
-        t[2 * i] = _mm256_unpacklo_ps(r[2 * i], r[2 * i + 1]);
-        t[2 * i + 1] = _mm256_unpackhi_ps(r[2 * i], r[2 * i + 1]);
-    }
-    for (int i = 0; i < 2; ++i)
-        for (int h = 0; h < 2; ++h) {
-            u[4 * i + 2 * h] = _mm256_shuffle_ps(t[4 * i + h], t[4 * i + 2 + h], 0x44);
-            u[4 * i + 2 * h + 1] = _mm256_shuffle_ps(t[4 * i + h], t[4 * i + 2 + h], 0xEE);
-        }
-    /* u[0..3]: components 0-3 (low half) / 4-7 (high half) of rows 0-3; u[4..7] of rows 4-7 */
-    for (int c = 0; c < 4; ++c) {
-        r[c] = _mm256_permute2f128_ps(u[c], u[4 + c], 0x20);
-        r[4 + c] = _mm256_permute2f128_ps(u[c], u[4 + c], 0x31);
-    }
-}
 
 /* float32, rigid bones, few poses: each joint's real part and dual quaternion interleaved in one
  * 8-float row, so an influence is one 256-bit load and one fused multiply-add (the scalar form
