@@ -410,6 +410,28 @@ def test_hrbf_kernel_equals_pytorch_for_odd_and_even_point_counts(count: int, ce
     torch.testing.assert_close(fused[1], plain[1], rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize("count", [1, 5, 8, 9, 16, 23])
+def test_hrbf_kernel_float32_in_either_half_of_a_block(count: int) -> None:
+    """float32 blocks of 16 points run as two 8-lane halves with AVX2 (one half when the
+    block's points fit in it): every count gives the float64 values to float32 round-off."""
+    from torchskin.implicit import HRBF, hrbf_evaluate
+
+    g = torch.Generator().manual_seed(100 + count)
+    hrbf = HRBF(
+        torch.rand(2, 52, 3, generator=g, dtype=torch.float64),
+        torch.randn(2, 52, generator=g, dtype=torch.float64),
+        torch.randn(2, 52, 3, generator=g, dtype=torch.float64),
+        torch.randn(2, 4, generator=g, dtype=torch.float64),
+    )
+    points = torch.rand(2, count, 3, generator=g, dtype=torch.float64) * 1.2 - 0.1
+    value, grad = hrbf_evaluate(points.float(), HRBF(*(t.float() for t in hrbf)))
+    with _kernels.use_kernels(False):
+        ref_value, ref_grad = hrbf_evaluate(points, hrbf, exact=True)
+    scale = float(ref_value.abs().max()), float(ref_grad.abs().max())
+    assert float((value.double() - ref_value).abs().max()) < 1e-5 * scale[0]
+    assert float((grad.double() - ref_grad).abs().max()) < 1e-5 * scale[1]
+
+
 def test_fused_tables_follow_in_place_edits() -> None:
     verts, faces, weights, indices, parents, joints = _tube(21, 12)
     field = fit_skinning_field(verts, faces, weights, indices, parents, joints, seed=0)

@@ -93,6 +93,72 @@ static inline void hrbf_lanes_avx512_f32(const float *s, int64_t N, const float 
     _mm512_storeu_ps(hy, GY); _mm512_storeu_ps(hz, GZ);
 }
 #define HRBF_LANES hrbf_lanes_avx512_f32
+#elif defined(__AVX2__) && defined(__FMA__)
+#include <immintrin.h>
+/* One centre's terms at 8 points (X, Y, Z) with AVX2, accumulated into H, GX, GY, GZ; cx .. ez
+ * are the centre's broadcast table entries (the generic loop's formulas, sqrt and division). */
+#define HRBF_AVX2_TERMS(X, Y, Z, H, GX, GY, GZ)                                                   \
+    {                                                                                             \
+        __m256 dx = _mm256_sub_ps(X, cx), dy = _mm256_sub_ps(Y, cy), dz = _mm256_sub_ps(Z, cz);  \
+        __m256 r2 = _mm256_fmadd_ps(dz, dz, _mm256_fmadd_ps(dy, dy, _mm256_mul_ps(dx, dx)));     \
+        r2 = _mm256_max_ps(r2, floor_);  /* tiny for a NaN r2, as r2 > tiny ? r2 : tiny */      \
+        __m256 r = _mm256_sqrt_ps(r2);                                                          \
+        __m256 bd = _mm256_fmadd_ps(ez, dz, _mm256_fmadd_ps(ey, dy, _mm256_mul_ps(ex, dx)));     \
+        H = _mm256_fmadd_ps(r, _mm256_fmadd_ps(r2, al, bd), H);                                 \
+        __m256 w = _mm256_fmadd_ps(r, al3, _mm256_div_ps(bd, r));                               \
+        GX = _mm256_add_ps(GX, _mm256_fmadd_ps(w, dx, _mm256_mul_ps(r, ex)));                   \
+        GY = _mm256_add_ps(GY, _mm256_fmadd_ps(w, dy, _mm256_mul_ps(r, ey)));                   \
+        GZ = _mm256_add_ps(GZ, _mm256_fmadd_ps(w, dz, _mm256_mul_ps(r, ez)));                   \
+    }
+#define HRBF_AVX2_CENTRE                                                                          \
+    const __m256 cx = _mm256_set1_ps(s[j]), cy = _mm256_set1_ps(s[N + j]);                       \
+    const __m256 cz = _mm256_set1_ps(s[2 * N + j]), al = _mm256_set1_ps(s[3 * N + j]);            \
+    const __m256 al3 = _mm256_set1_ps(s[4 * N + j]), ex = _mm256_set1_ps(s[5 * N + j]);           \
+    const __m256 ey = _mm256_set1_ps(s[6 * N + j]), ez = _mm256_set1_ps(s[7 * N + j]);
+/* implicit_body.h's hrbf_lanes for float with AVX2: the 16 points as two 8-lane halves, and only
+ * the halves that `halves` names (bit 0: lanes 0-7, bit 1: lanes 8-15; the others are left 0). A
+ * bone that only some lanes of a block need often needs one half (30% of the HRBF visits on the
+ * bench's tube), which then costs half: a frame 0.94x the time of the 16-lane loop (Zen 3). */
+static inline void hrbf_halves_avx2_f32(const float *s, int64_t N, const float *qx,
+                                        const float *qy, const float *qz, float tiny, float *h,
+                                        float *hx, float *hy, float *hz, int halves)
+{
+    const __m256 floor_ = _mm256_set1_ps(tiny);
+    if (halves == 3) {  /* both: each centre's broadcasts shared */
+        const __m256 x0 = _mm256_loadu_ps(qx), y0 = _mm256_loadu_ps(qy), z0 = _mm256_loadu_ps(qz);
+        const __m256 x1 = _mm256_loadu_ps(qx + 8), y1 = _mm256_loadu_ps(qy + 8);
+        const __m256 z1 = _mm256_loadu_ps(qz + 8);
+        __m256 H0 = _mm256_setzero_ps(), GX0 = H0, GY0 = H0, GZ0 = H0;
+        __m256 H1 = H0, GX1 = H0, GY1 = H0, GZ1 = H0;
+        for (int64_t j = 0; j < N; ++j) {
+            HRBF_AVX2_CENTRE
+            HRBF_AVX2_TERMS(x0, y0, z0, H0, GX0, GY0, GZ0)
+            HRBF_AVX2_TERMS(x1, y1, z1, H1, GX1, GY1, GZ1)
+        }
+        _mm256_storeu_ps(h, H0); _mm256_storeu_ps(hx, GX0);
+        _mm256_storeu_ps(hy, GY0); _mm256_storeu_ps(hz, GZ0);
+        _mm256_storeu_ps(h + 8, H1); _mm256_storeu_ps(hx + 8, GX1);
+        _mm256_storeu_ps(hy + 8, GY1); _mm256_storeu_ps(hz + 8, GZ1);
+        return;
+    }
+    for (int part = 0; part < 2; ++part) {
+        const int o = 8 * part;
+        __m256 H = _mm256_setzero_ps(), GX = H, GY = H, GZ = H;
+        if (halves >> part & 1) {
+            const __m256 x = _mm256_loadu_ps(qx + o), y = _mm256_loadu_ps(qy + o);
+            const __m256 z = _mm256_loadu_ps(qz + o);
+            for (int64_t j = 0; j < N; ++j) {
+                HRBF_AVX2_CENTRE
+                HRBF_AVX2_TERMS(x, y, z, H, GX, GY, GZ)
+            }
+        }
+        _mm256_storeu_ps(h + o, H); _mm256_storeu_ps(hx + o, GX);
+        _mm256_storeu_ps(hy + o, GY); _mm256_storeu_ps(hz + o, GZ);
+    }
+}
+#undef HRBF_AVX2_TERMS
+#undef HRBF_AVX2_CENTRE
+#define HRBF_HALVES hrbf_halves_avx2_f32
 #endif
 
 #define REAL float
@@ -107,6 +173,7 @@ static inline void hrbf_lanes_avx512_f32(const float *s, int64_t N, const float 
 #undef POW
 #undef SFX
 #undef HRBF_LANES
+#undef HRBF_HALVES
 
 #define REAL double
 #define BOUND_MARGIN (64 * DBL_EPSILON)

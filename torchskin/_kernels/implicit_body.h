@@ -20,14 +20,20 @@ typedef struct {
  * (qx, qy, qz), over the N centres of its table s (8, N): cx, cy, cz, alpha, 3 alpha,
  * 3 beta (x, y, z). With d = q - c_j, r = max(|d|, sqrt(tiny)), b = 3 beta_j . d:
  * h += r (alpha_j r^2 + b), grad += (3 alpha_j r + b / r) d + 3 beta_j r (the polynomial part is
- * the caller's). HRBF_LANES, where defined, replaces the loop (float with AVX-512, implicit.c). */
+ * the caller's). HRBF_LANES, where defined, replaces the loop (float with AVX-512, implicit.c),
+ * and HRBF_HALVES (float with AVX2) evaluates only the 8-lane halves that `halves` names (bit 0:
+ * lanes 0-7, bit 1: lanes 8-15); the others evaluate every lane. */
 static inline void SFX(hrbf_lanes)(const REAL *s, int64_t N, const REAL *qx, const REAL *qy,
                                    const REAL *qz, REAL tiny, REAL *h, REAL *hx, REAL *hy,
-                                   REAL *hz)
+                                   REAL *hz, int halves)
 {
-#ifdef HRBF_LANES
+#if defined(HRBF_HALVES)
+    HRBF_HALVES(s, N, qx, qy, qz, tiny, h, hx, hy, hz, halves);
+#elif defined(HRBF_LANES)
+    (void)halves;
     HRBF_LANES(s, N, qx, qy, qz, tiny, h, hx, hy, hz);
 #else
+    (void)halves;
     enum { L = POINT_BLOCK };
     for (int l = 0; l < L; ++l) h[l] = hx[l] = hy[l] = hz[l] = 0;
     for (int64_t j = 0; j < N; ++j) {
@@ -62,7 +68,8 @@ void SFX(hrbf_eval)(int64_t F, int64_t M, int64_t N, const REAL *points, const R
         REAL hz[POINT_BLOCK];
         for (int l = 0; l < count; ++l)
             for (int c = 0; c < 3; ++c) q[c][l] = pts[3 * l + c];
-        SFX(hrbf_lanes)(soa + f * 8 * N, N, q[0], q[1], q[2], tiny, h, hx, hy, hz);
+        SFX(hrbf_lanes)(soa + f * 8 * N, N, q[0], q[1], q[2], tiny, h, hx, hy, hz,
+                        count > POINT_BLOCK / 2 ? 3 : 1);
         for (int l = 0; l < count; ++l) {
             const int64_t at = f * M + m0 + l;
             value[at] = h[l] + pl[0] + pl[1] * q[0][l] + pl[2] * q[1][l] + pl[3] * q[2][l];
@@ -231,7 +238,9 @@ ALWAYS_INLINE void SFX(visit_bone)(const SFX(Field) *fd, const SFX(Bounds) *bd, 
         }
     } else {
         const REAL *pl = fd->poly + 4 * k;
-        SFX(hrbf_lanes)(fd->soa + k * 8 * N, N, qx, qy, qz, htiny, h, hx, hy, hz);
+        int halves = 0;
+        for (int l = 0; l < L; ++l) halves |= need[l] ? 1 << (l >= L / 2) : 0;
+        SFX(hrbf_lanes)(fd->soa + k * 8 * N, N, qx, qy, qz, htiny, h, hx, hy, hz, halves);
 #pragma omp simd
         for (int l = 0; l < L; ++l) {
             h[l] += pl[0] + pl[1] * qx[l] + pl[2] * qy[l] + pl[3] * qz[l];
