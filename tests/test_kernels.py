@@ -40,7 +40,8 @@ def test_kernels_load_and_share_torch_openmp() -> None:
     assert len(runtimes) == 1, runtimes  # one OpenMP pool: torch's
 
 
-# 16, 32, 48, 128 poses exercise the 16x16 register-tile stores (full and partial blocks).
+# 16, 32, 48, 128 poses exercise the register-tile stores and the AVX2 pose blocks of 16 and
+# 32 (full and partial blocks).
 @pytest.mark.parametrize("poses", [1, 3, 4, 16, 37, 48, 128])
 def test_lbs_kernel_matches_torch_path(poses: int, dtype: torch.dtype, generator) -> None:
     verts, weights, indices = _rig(301, 7, 4, dtype, generator)

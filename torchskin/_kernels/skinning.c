@@ -144,6 +144,53 @@ static inline int transpose_tiles_f32(const float *src, int64_t src_stride, floa
         for (int64_t b = 0; b < (W); ++b) { c0[b] = a0[b]; c1[b] = a1[b]; c2[b] = a2[b]; }        \
     }
 
+#if defined(__AVX2__) && defined(__FMA__) && !defined(__AVX512F__)
+/* LBS_BLOCK for float32 and W = 16 or 32 poses with AVX2 intrinsics: the 3 x W/8 accumulators
+ * stay in registers across the influences. GCC's form of LBS_BLOCK zeroed its accumulator
+ * arrays with `rep stos` (a fifth of the time) and kept them in memory: 22 cycles per
+ * vertex-pose on Zen 3, where the products alone need 3. Same rounding as LBS_BLOCK (each
+ * influence's four products summed, then added). */
+#define LBS_BLOCK_AVX2(W)                                                                         \
+static inline void lbs_block_avx2_##W(int64_t v0, int64_t v1, int64_t K, int64_t pw,            \
+                                      const float *rest, const float *weights,                  \
+                                      const int64_t *indices, const float *table,               \
+                                      float acc[VB][3][PB])                                     \
+{                                                                                                 \
+    enum { Q = (W) / 8 };                                                                         \
+    for (int64_t v = v0; v < v1; ++v) {                                                           \
+        __m256 a[3][Q];                                                                           \
+        for (int c = 0; c < 3; ++c)                                                               \
+            for (int q = 0; q < Q; ++q) a[c][q] = _mm256_setzero_ps();                            \
+        const float x = rest[3 * v], y = rest[3 * v + 1], z = rest[3 * v + 2];                    \
+        for (int64_t k = 0; k < K; ++k) {                                                         \
+            const float w = weights[v * K + k];                                                   \
+            if (w == 0) continue;                                                                 \
+            const float *t = table + indices[v * K + k] * 12 * pw;                                \
+            const __m256 wx = _mm256_set1_ps(w * x), wy = _mm256_set1_ps(w * y);                  \
+            const __m256 wz = _mm256_set1_ps(w * z), ww = _mm256_set1_ps(w);                      \
+            for (int c = 0; c < 3; ++c)                                                           \
+                for (int q = 0; q < Q; ++q) {                                                     \
+                    const float *r = t + 4 * c * pw + 8 * q;                                      \
+                    __m256 sum = _mm256_mul_ps(wx, _mm256_loadu_ps(r));                           \
+                    sum = _mm256_fmadd_ps(wy, _mm256_loadu_ps(r + pw), sum);                      \
+                    sum = _mm256_fmadd_ps(wz, _mm256_loadu_ps(r + 2 * pw), sum);                  \
+                    sum = _mm256_fmadd_ps(ww, _mm256_loadu_ps(r + 3 * pw), sum);                  \
+                    a[c][q] = _mm256_add_ps(a[c][q], sum);                                        \
+                }                                                                                 \
+        }                                                                                         \
+        for (int c = 0; c < 3; ++c)                                                               \
+            for (int q = 0; q < Q; ++q) _mm256_storeu_ps(&acc[v - v0][c][8 * q], a[c][q]);       \
+    }                                                                                             \
+}
+LBS_BLOCK_AVX2(16)
+LBS_BLOCK_AVX2(32)
+#define LBS_FULL_BLOCK_float(W)                                                                   \
+    lbs_block_avx2_##W(v0, v1, K, pw, rest, weights, indices, table, acc);
+#else
+#define LBS_FULL_BLOCK_float(W) LBS_BLOCK(float, W)
+#endif
+#define LBS_FULL_BLOCK_double(W) LBS_BLOCK(double, W)
+
 #define LBS_FORWARD(NAME, REAL, TILES)                                                            \
 void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *rest, const REAL *weights,      \
           const int64_t *indices, const REAL *affine, REAL *out, int threads)                      \
@@ -156,8 +203,8 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *re
         for (int64_t blk = 0; blk < blocks; ++blk) {                                              \
             REAL acc[VB][3][PB];                                                                  \
             int64_t v0 = blk * VB, v1 = v0 + VB < V ? v0 + VB : V;                                \
-            if (pw == 32 && nb == 32) { LBS_BLOCK(REAL, 32) }                                     \
-            else if (pw == 16 && nb == 16) { LBS_BLOCK(REAL, 16) }                                \
+            if (pw == 32 && nb == 32) { LBS_FULL_BLOCK_##REAL(32) }                               \
+            else if (pw == 16 && nb == 16) { LBS_FULL_BLOCK_##REAL(16) }                          \
             else { LBS_BLOCK(REAL, nb) }                                                          \
             if (v1 - v0 == VB && TILES(&acc[0][0][0], PB, out + (b0 * V + v0) * 3, 3 * V, 3 * VB, nb)) \
                 continue;                                                                         \
