@@ -405,6 +405,11 @@ LBS_FORWARD_FEW(lbs_forward_few_f64, double, LBS_FEW_VERTEX(double))
         if (grad_rest) { grad_rest[3 * v] = 0; grad_rest[3 * v + 1] = 0; grad_rest[3 * v + 2] = 0; }\
     }                                                                                             \
     const REAL *gin = grad_out + (b0 * V + v0) * 3;                                               \
+    /* the next block's rows, one per pose: too many streams for the hardware prefetcher */     \
+    if (v1 + VB <= V)                                                                             \
+        for (int64_t b = 0; b < nb; ++b)                                                          \
+            for (int64_t e = 0; e < 3 * VB; e += 64 / (int64_t)sizeof(REAL))                      \
+                __builtin_prefetch(gin + b * V * 3 + 3 * VB + e);                                 \
     if (!(v1 - v0 == VB && TILES(gin, 3 * V, &g[0][0][0], PB, nb, 3 * VB)))                       \
         for (int64_t b = 0; b < nb; ++b) {                                                        \
             const REAL *go = gin + b * V * 3;                                                     \
