@@ -163,6 +163,10 @@ def _declare(library: ctypes.CDLL) -> None:
             [i64] * 3 + [ptr] * 3 + [real] + [ptr] * 2 + [cint]
         )
         getattr(library, f"hrbf_eval_{suffix}").restype = None
+        getattr(library, f"hrbf_eval_coefficients_{suffix}").argtypes = (
+            [i64] * 3 + [ptr] * 5 + [real] + [ptr] * 2 + [cint]
+        )
+        getattr(library, f"hrbf_eval_coefficients_{suffix}").restype = cint
         getattr(library, f"fk_forward_{suffix}").restype = None
         getattr(library, f"dqs_forward_rigid_{suffix}").argtypes = getattr(
             library, f"dqs_forward_{suffix}"
@@ -746,23 +750,22 @@ def hrbf_forward(
     ``points (F, M, 3)``; centres ``(F, N, 3)``, ``alpha (F, N)``, ``beta (F, N, 3)``, ``poly
     (F, 4)``. Explicit differences (exact near centres); no autograd."""
     fields, count = points.shape[:2]
-    soa = hrbf_table(centers, alpha, beta)
-    centres = soa.shape[2]
-    points, poly = points.contiguous(), poly.contiguous()
+    centres = centers.shape[1]
+    inputs = [t.contiguous() for t in (points, centers, alpha, beta, poly)]
     value = torch.empty((fields, count), dtype=points.dtype)
     grad = torch.empty((fields, count, 3), dtype=points.dtype)
-    getattr(_library(), f"hrbf_eval_{_suffix(points.dtype)}")(
+    status = getattr(_library(), f"hrbf_eval_coefficients_{_suffix(points.dtype)}")(
         fields,
         count,
         centres,
-        points.data_ptr(),
-        soa.data_ptr(),
-        poly.data_ptr(),
+        *(t.data_ptr() for t in inputs),
         tiny,
         value.data_ptr(),
         grad.data_ptr(),
         _threads(fields * count * centres * 4),
     )
+    if status != 0:
+        raise MemoryError("hrbf_evaluate: no memory for the kernel's centre table")
     return value, grad
 
 

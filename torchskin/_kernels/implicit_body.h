@@ -80,6 +80,33 @@ void SFX(hrbf_eval)(int64_t F, int64_t M, int64_t N, const REAL *points, const R
     }
 }
 
+/* hrbf_eval from the coefficients as they are, centres (F, N, 3), alpha (F, N), beta (F, N, 3):
+ * the centre table (hrbf_lanes's rows cx, cy, cz, alpha, 3 alpha, 3 beta) built here, as
+ * torchskin._kernels.hrbf_table does, saves the half-dozen tensor operations of a call (a
+ * third of a 100-centre, 7k-point call). Returns 0, or -1 when out of memory. */
+int SFX(hrbf_eval_coefficients)(int64_t F, int64_t M, int64_t N, const REAL *points,
+                                const REAL *centers, const REAL *alpha, const REAL *beta,
+                                const REAL *poly, REAL tiny, REAL *value, REAL *grad,
+                                int threads)
+{
+    REAL *soa = (REAL *)malloc(sizeof(REAL) * (size_t)(8 * F * N + 1));
+    if (!soa) return -1;
+    for (int64_t f = 0; f < F; ++f)
+        for (int64_t j = 0; j < N; ++j) {
+            REAL *s = soa + f * 8 * N + j;
+            const int64_t at = f * N + j;
+            for (int c = 0; c < 3; ++c) {
+                s[c * N] = centers[3 * at + c];
+                s[(5 + c) * N] = 3 * beta[3 * at + c];
+            }
+            s[3 * N] = alpha[at];
+            s[4 * N] = 3 * alpha[at];
+        }
+    SFX(hrbf_eval)(F, M, N, points, soa, poly, tiny, value, grad, threads);
+    free(soa);
+    return 0;
+}
+
 static inline SFX(Field) SFX(field_data)(int64_t F, int64_t N, int64_t n, const REAL *params,
                                          const REAL *posed, const int64_t *grid_index,
                                          const REAL *soa, const REAL *poly, const REAL *grids,
