@@ -554,6 +554,83 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, const REAL *rest, const RE
         }                                                                                         \
     }
 
+#if defined(__AVX2__) && defined(__FMA__) && !defined(__AVX512F__)
+/* DQS_BLOCK for float32, rigid bones and full blocks of 16 poses with AVX2 intrinsics: each
+ * vertex's poses in two halves of 8, whose eight accumulators stay in registers across the
+ * influences (GCC's form kept them in memory and zeroed them with rep stos: the lesson of
+ * lbs_block_avx2). The formulas, and their order, are DQS_BLOCK's. */
+static inline void dqs_block_rigid_avx2(int64_t v0, int64_t v1, int64_t K, int64_t pw,
+                                        const float *rest, const float *weights,
+                                        const int64_t *indices, const int64_t *pivots,
+                                        int running, const float *rtable, const float *dtable,
+                                        float eps, float acc[VB][3][PB])
+{
+    typedef float Vec8 __attribute__((vector_size(32)));
+    const __m256 zero = _mm256_setzero_ps(), negative = _mm256_set1_ps(-0.0f);
+    const Vec8 floor_ = (Vec8)_mm256_set1_ps(eps);
+    for (int64_t v = v0; v < v1; ++v) {
+        const float *pivot = running ? NULL : rtable + pivots[v] * 4 * pw;
+        const Vec8 x = (Vec8)_mm256_set1_ps(rest[3 * v]), y = (Vec8)_mm256_set1_ps(rest[3 * v + 1]);
+        const Vec8 z = (Vec8)_mm256_set1_ps(rest[3 * v + 2]);
+        for (int64_t h = 0; h < 16; h += 8) {
+            __m256 q0 = zero, q1 = zero, q2 = zero, q3 = zero, q4 = zero, q5 = zero, q6 = zero;
+            __m256 q7 = zero;
+            for (int64_t k = 0; k < K; ++k) {
+                const float w = weights[v * K + k];
+                if (w == 0) continue;
+                const int64_t j = indices[v * K + k];
+                const float *r = rtable + j * 4 * pw + h, *g = dtable + j * 4 * pw + h;
+                const __m256 r0 = _mm256_loadu_ps(r), r1 = _mm256_loadu_ps(r + pw);
+                const __m256 r2 = _mm256_loadu_ps(r + 2 * pw), r3 = _mm256_loadu_ps(r + 3 * pw);
+                __m256 d;
+                if (running) {
+                    d = _mm256_fmadd_ps(q1, r1, _mm256_mul_ps(q0, r0));
+                    d = _mm256_fmadd_ps(q3, r3, _mm256_fmadd_ps(q2, r2, d));
+                } else {
+                    const float *p = pivot + h;
+                    d = _mm256_fmadd_ps(_mm256_loadu_ps(p + pw), r1,
+                                        _mm256_mul_ps(_mm256_loadu_ps(p), r0));
+                    d = _mm256_fmadd_ps(_mm256_loadu_ps(p + 2 * pw), r2, d);
+                    d = _mm256_fmadd_ps(_mm256_loadu_ps(p + 3 * pw), r3, d);
+                }
+                /* d < 0 ? -w : w (NaN and -0: w) */
+                const __m256 s = _mm256_xor_ps(
+                    _mm256_set1_ps(w), _mm256_and_ps(_mm256_cmp_ps(d, zero, _CMP_LT_OQ), negative));
+                q0 = _mm256_fmadd_ps(s, r0, q0); q1 = _mm256_fmadd_ps(s, r1, q1);
+                q2 = _mm256_fmadd_ps(s, r2, q2); q3 = _mm256_fmadd_ps(s, r3, q3);
+                q4 = _mm256_fmadd_ps(s, _mm256_loadu_ps(g), q4);
+                q5 = _mm256_fmadd_ps(s, _mm256_loadu_ps(g + pw), q5);
+                q6 = _mm256_fmadd_ps(s, _mm256_loadu_ps(g + 2 * pw), q6);
+                q7 = _mm256_fmadd_ps(s, _mm256_loadu_ps(g + 3 * pw), q7);
+            }
+            const Vec8 a0 = (Vec8)q0, dx = (Vec8)q1, dy = (Vec8)q2, dz = (Vec8)q3;
+            const Vec8 ae = (Vec8)q4, ex = (Vec8)q5, ey = (Vec8)q6, ez = (Vec8)q7;
+            const Vec8 n2 = a0 * a0 + dx * dx + dy * dy + dz * dz;
+            /* max(n2, eps): eps where n2 is NaN, as DQS_BLOCK's n2 > eps ? n2 : eps */
+            const Vec8 scale = 2 / (Vec8)_mm256_max_ps((__m256)n2, (__m256)floor_);
+            const Vec8 ux = dy * z - dz * y + a0 * x + ex;
+            const Vec8 uy = dz * x - dx * z + a0 * y + ey;
+            const Vec8 uz = dx * y - dy * x + a0 * z + ez;
+            _mm256_storeu_ps(&acc[v - v0][0][h],
+                             (__m256)(x + scale * (dy * uz - dz * uy + a0 * ex - ae * dx)));
+            _mm256_storeu_ps(&acc[v - v0][1][h],
+                             (__m256)(y + scale * (dz * ux - dx * uz + a0 * ey - ae * dy)));
+            _mm256_storeu_ps(&acc[v - v0][2][h],
+                             (__m256)(z + scale * (dx * uy - dy * ux + a0 * ez - ae * dz)));
+        }
+    }
+}
+#define DQS_FULL_BLOCK_float_1                                                                    \
+    dqs_block_rigid_avx2(v0, v1, K, pw, rest, weights, indices, pivots, running, rtable, dtable, \
+                         eps, acc);
+#else
+#define DQS_FULL_BLOCK_float_1 DQS_BLOCK(float, 1, 16)
+#endif
+#define DQS_FULL_BLOCK_float_0 DQS_BLOCK(float, 0, 16)
+#define DQS_FULL_BLOCK_double_1 DQS_BLOCK(double, 1, 16)
+#define DQS_FULL_BLOCK_double_0 DQS_BLOCK(double, 0, 16)
+#define DQS_FULL_BLOCK(REAL, RIGID) DQS_FULL_BLOCK_##REAL##_##RIGID
+
 #define DQS_FORWARD(NAME, REAL, RIGID, TILES)                                                     \
 void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *rest, const REAL *weights,      \
           const int64_t *indices, const int64_t *pivots, int running, const REAL *real,            \
@@ -569,7 +646,7 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *re
             REAL acc[VB][3][PB];                                                                  \
             int64_t v0 = blk * VB, v1 = v0 + VB < V ? v0 + VB : V;                                \
             if (pw == 32 && nb == 32) { DQS_BLOCK(REAL, RIGID, 32) }                              \
-            else if (pw == 16 && nb == 16) { DQS_BLOCK(REAL, RIGID, 16) }                         \
+            else if (pw == 16 && nb == 16) { DQS_FULL_BLOCK(REAL, RIGID) }                        \
             else { DQS_BLOCK(REAL, RIGID, nb) }                                                   \
             if (v1 - v0 == VB && TILES(&acc[0][0][0], PB, out + (b0 * V + v0) * 3, 3 * V, 3 * VB, nb)) \
                 continue;                                                                         \
