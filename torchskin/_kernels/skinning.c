@@ -1270,6 +1270,161 @@ void advise_huge_pages(void *pointer, int64_t bytes)
         }                                                                                         \
     }
 
+#if defined(__AVX2__) && defined(__FMA__) && !defined(__AVX512F__)
+/* DQS_BACKWARD_BLOCK(float, 16, 1, 1) with AVX2 intrinsics: rigid bones, at most DQS_STORED_K
+ * influences, full blocks of 16 poses, as two halves of 8 whose blend, closed-form gradient
+ * and per-influence sums stay in registers (the lesson of dqs_block_rigid_avx2). The formulas,
+ * and their order, are DQS_BACKWARD_BLOCK's; sums over the poses (the weight and rest-point
+ * gradients) are taken per half, so they differ from it by round-off. */
+static inline void dqs_backward_rigid_avx2(int64_t v0, int64_t v1, int64_t K, int64_t pw,
+                                           const float *rest, const float *weights,
+                                           const int64_t *indices, const int64_t *pivots,
+                                           int running, const float *rtable, const float *dtable,
+                                           float eps, float g[VB][3][PB], float *grad_weights,
+                                           float *grad_rest, float *terms)
+{
+    typedef float Vec8 __attribute__((vector_size(32)));
+    typedef int32_t Int8 __attribute__((vector_size(32)));
+    const __m256 zero = _mm256_setzero_ps(), negative = _mm256_set1_ps(-0.0f);
+    const Vec8 floor_ = (Vec8)_mm256_set1_ps(eps);
+    for (int64_t v = v0; v < v1; ++v) {
+        const float *pivot = rtable + pivots[v] * 4 * pw; /* read only without the running pivot */
+        const float xs = rest[3 * v], ys = rest[3 * v + 1], zs = rest[3 * v + 2];
+        const Vec8 x = (Vec8)_mm256_set1_ps(xs), y = (Vec8)_mm256_set1_ps(ys);
+        const Vec8 z = (Vec8)_mm256_set1_ps(zs);
+        float rest_grad[3] = {0, 0, 0};
+        __m256 weight_grad[DQS_STORED_K];  /* per influence, summed over the lanes at the end */
+        for (int64_t k = 0; k < K; ++k) weight_grad[k] = zero;
+        for (int64_t h = 0; h < 16; h += 8) {
+            __m256 sg[DQS_STORED_K], gx[DQS_STORED_K][4];
+            __m256 q0 = zero, q1 = zero, q2 = zero, q3 = zero, q4 = zero, q5 = zero, q6 = zero;
+            __m256 q7 = zero;
+            for (int64_t k = 0; k < K; ++k) { /* the forward's blend (zero weights too: signs) */
+                const float w = weights[v * K + k];
+                const int64_t j = indices[v * K + k];
+                const float *r = rtable + j * 4 * pw + h, *G = dtable + j * 16 * pw + h;
+                const __m256 r0 = _mm256_loadu_ps(r), r1 = _mm256_loadu_ps(r + pw);
+                const __m256 r2 = _mm256_loadu_ps(r + 2 * pw), r3 = _mm256_loadu_ps(r + 3 * pw);
+                __m256 d;
+                if (running) {
+                    d = _mm256_fmadd_ps(q1, r1, _mm256_mul_ps(q0, r0));
+                    d = _mm256_fmadd_ps(q3, r3, _mm256_fmadd_ps(q2, r2, d));
+                } else {
+                    const float *p = pivot + h;
+                    d = _mm256_fmadd_ps(_mm256_loadu_ps(p + pw), r1,
+                                        _mm256_mul_ps(_mm256_loadu_ps(p), r0));
+                    d = _mm256_fmadd_ps(_mm256_loadu_ps(p + 2 * pw), r2, d);
+                    d = _mm256_fmadd_ps(_mm256_loadu_ps(p + 3 * pw), r3, d);
+                }
+                const __m256 flip = _mm256_and_ps(_mm256_cmp_ps(d, zero, _CMP_LT_OQ), negative);
+                const __m256 s = _mm256_xor_ps(_mm256_set1_ps(w), flip);
+                sg[k] = _mm256_xor_ps(_mm256_set1_ps(1.0f), flip);
+                for (int c = 0; c < 4; ++c) gx[k][c] = _mm256_loadu_ps(G + (4 * c + 3) * pw);
+                q0 = _mm256_fmadd_ps(s, r0, q0); q1 = _mm256_fmadd_ps(s, r1, q1);
+                q2 = _mm256_fmadd_ps(s, r2, q2); q3 = _mm256_fmadd_ps(s, r3, q3);
+                q4 = _mm256_fmadd_ps(s, gx[k][0], q4); q5 = _mm256_fmadd_ps(s, gx[k][1], q5);
+                q6 = _mm256_fmadd_ps(s, gx[k][2], q6); q7 = _mm256_fmadd_ps(s, gx[k][3], q7);
+            }
+            /* the closed form, backwards */
+            const Vec8 a0 = (Vec8)q0, dx = (Vec8)q1, dy = (Vec8)q2, dz = (Vec8)q3;
+            const Vec8 ae = (Vec8)q4, ex = (Vec8)q5, ey = (Vec8)q6, ez = (Vec8)q7;
+            const Vec8 n2 = a0 * a0 + dx * dx + dy * dy + dz * dz;
+            const Vec8 sc = 2 / (Vec8)_mm256_max_ps((__m256)n2, (__m256)floor_);
+            const Vec8 ux = dy * z - dz * y + a0 * x + ex;
+            const Vec8 uy = dz * x - dx * z + a0 * y + ey;
+            const Vec8 uz = dx * y - dy * x + a0 * z + ez;
+            const Vec8 ox = dy * uz - dz * uy + a0 * ex - ae * dx;
+            const Vec8 oy = dz * ux - dx * uz + a0 * ey - ae * dy;
+            const Vec8 oz = dx * uy - dy * ux + a0 * ez - ae * dz;
+            const Vec8 hx = (Vec8)_mm256_loadu_ps(&g[v - v0][0][h]);
+            const Vec8 hy = (Vec8)_mm256_loadu_ps(&g[v - v0][1][h]);
+            const Vec8 hz = (Vec8)_mm256_loadu_ps(&g[v - v0][2][h]);
+            const Vec8 cc = -(hx * ox + hy * oy + hz * oz) * sc * sc;
+            const Vec8 c = (Vec8)((Int8)cc & (Int8)(n2 > floor_));  /* n2 > eps ? cc : 0 */
+            const Vec8 gxv = sc * hx, gyv = sc * hy, gzv = sc * hz;
+            const Vec8 vx = gyv * dz - gzv * dy, vy = gzv * dx - gxv * dz, vz = gxv * dy - gyv * dx;
+            Vec8 gq[8];
+            gq[0] = gxv * ex + gyv * ey + gzv * ez + vx * x + vy * y + vz * z + c * a0;
+            gq[1] = uy * gzv - uz * gyv - ae * gxv + y * vz - z * vy + c * dx;
+            gq[2] = uz * gxv - ux * gzv - ae * gyv + z * vx - x * vz + c * dy;
+            gq[3] = ux * gyv - uy * gxv - ae * gzv + x * vy - y * vx + c * dz;
+            gq[4] = -(gxv * dx + gyv * dy + gzv * dz);
+            gq[5] = a0 * gxv + vx; gq[6] = a0 * gyv + vy; gq[7] = a0 * gzv + vz;
+            Vec8 pl0 = hx + vy * dz - vz * dy + a0 * vx;
+            Vec8 pl1 = hy + vz * dx - vx * dz + a0 * vy;
+            Vec8 pl2 = hz + vx * dy - vy * dx + a0 * vz;
+            for (int64_t k = 0; k < K; ++k) { /* the blend, backwards */
+                const float w = weights[v * K + k];
+                const int64_t j = indices[v * K + k];
+                const float *r = rtable + j * 4 * pw + h, *G = dtable + j * 16 * pw + h;
+                const Vec8 term = (Vec8)_mm256_loadu_ps(r) * gq[0]
+                                  + (Vec8)_mm256_loadu_ps(r + pw) * gq[1]
+                                  + (Vec8)_mm256_loadu_ps(r + 2 * pw) * gq[2]
+                                  + (Vec8)_mm256_loadu_ps(r + 3 * pw) * gq[3]
+                                  + gq[4] * (Vec8)gx[k][0] + gq[5] * (Vec8)gx[k][1]
+                                  + gq[6] * (Vec8)gx[k][2] + gq[7] * (Vec8)gx[k][3];
+                weight_grad[k] = (__m256)((Vec8)weight_grad[k] + (Vec8)sg[k] * term);
+                if (w == 0) continue; /* its terms and the rest point get nothing */
+                const Vec8 sk = (Vec8)sg[k] * w;
+                if (grad_rest) {
+#define DQS_AVX2_COLUMN(c)                                                                        \
+    ((Vec8)_mm256_loadu_ps(G + (c) * pw) * gq[4] + (Vec8)_mm256_loadu_ps(G + (4 + (c)) * pw) * gq[5] \
+     + (Vec8)_mm256_loadu_ps(G + (8 + (c)) * pw) * gq[6]                                          \
+     + (Vec8)_mm256_loadu_ps(G + (12 + (c)) * pw) * gq[7])
+                    pl0 += sk * DQS_AVX2_COLUMN(0);
+                    pl1 += sk * DQS_AVX2_COLUMN(1);
+                    pl2 += sk * DQS_AVX2_COLUMN(2);
+#undef DQS_AVX2_COLUMN
+                }
+                if (!terms) continue;
+                float *m = terms + j * 20 * pw + h;
+                for (int c = 0; c < 4; ++c) {
+                    __m256 row = _mm256_loadu_ps(m + c * pw);
+                    _mm256_storeu_ps(m + c * pw, (__m256)((Vec8)row + sk * gq[c]));
+                }
+                for (int c = 0; c < 4; ++c) {
+                    const Vec8 e = sk * gq[4 + c];
+                    float *o = m + (4 + 4 * c) * pw;
+                    _mm256_storeu_ps(o, (__m256)((Vec8)_mm256_loadu_ps(o) + e * x));
+                    _mm256_storeu_ps(o + pw, (__m256)((Vec8)_mm256_loadu_ps(o + pw) + e * y));
+                    _mm256_storeu_ps(o + 2 * pw, (__m256)((Vec8)_mm256_loadu_ps(o + 2 * pw) + e * z));
+                    _mm256_storeu_ps(o + 3 * pw, (__m256)((Vec8)_mm256_loadu_ps(o + 3 * pw) + e));
+                }
+            }
+            if (grad_rest) {
+                const Vec8 part[3] = {pl0, pl1, pl2};
+                for (int c = 0; c < 3; ++c) {
+                    __m128 sum = _mm_add_ps(_mm256_castps256_ps128((__m256)part[c]),
+                                            _mm256_extractf128_ps((__m256)part[c], 1));
+                    sum = _mm_add_ps(sum, _mm_movehl_ps(sum, sum));
+                    sum = _mm_add_ss(sum, _mm_movehdup_ps(sum));
+                    rest_grad[c] += _mm_cvtss_f32(sum);
+                }
+            }
+        }
+        if (grad_rest) {
+            grad_rest[3 * v] += rest_grad[0]; grad_rest[3 * v + 1] += rest_grad[1];
+            grad_rest[3 * v + 2] += rest_grad[2];
+        }
+        if (grad_weights)
+            for (int64_t k = 0; k < K; ++k) {
+                __m128 sum = _mm_add_ps(_mm256_castps256_ps128(weight_grad[k]),
+                                        _mm256_extractf128_ps(weight_grad[k], 1));
+                sum = _mm_add_ps(sum, _mm_movehl_ps(sum, sum));
+                sum = _mm_add_ss(sum, _mm_movehdup_ps(sum));
+                grad_weights[v * K + k] += _mm_cvtss_f32(sum);
+            }
+    }
+}
+#define DQS_BACKWARD_FULL_RIGID_float                                                             \
+    dqs_backward_rigid_avx2(v0, v1, K, pw, rest, weights, indices, pivots, running, rtable,      \
+                            dtable, eps, g, grad_weights, grad_rest,                              \
+                            mine ? mine + (b0 / pw) * J * 20 * pw : NULL);
+#else
+#define DQS_BACKWARD_FULL_RIGID_float DQS_BACKWARD_BLOCK(float, 16, 1, 1)
+#endif
+#define DQS_BACKWARD_FULL_RIGID_double DQS_BACKWARD_BLOCK(double, 16, 1, 1)
+
 #define DQS_BACKWARD(NAME, REAL, TILES)                                                           \
 void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *rest,              \
           const REAL *weights, const int64_t *indices, const int64_t *pivots, int running,        \
@@ -1292,7 +1447,7 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *re
                 BACKWARD_BLOCK_START(REAL, TILES)                                                 \
                 const int full = pw == 16 && nb == 16;                                            \
                 if (K > DQS_STORED_K) { DQS_BACKWARD_BLOCK(REAL, nb, 0, 0) }                      \
-                else if (rigid && full) { DQS_BACKWARD_BLOCK(REAL, 16, 1, 1) }                    \
+                else if (rigid && full) { DQS_BACKWARD_FULL_RIGID_##REAL }                        \
                 else if (rigid) { DQS_BACKWARD_BLOCK(REAL, nb, 1, 1) }                            \
                 else if (full) { DQS_BACKWARD_BLOCK(REAL, 16, 1, 0) }                             \
                 else { DQS_BACKWARD_BLOCK(REAL, nb, 1, 0) }                                       \
