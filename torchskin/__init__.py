@@ -5,6 +5,8 @@ glTF reader and writer in :mod:`torchskin.io`, the command line in :mod:`torchsk
 """
 
 from . import errors, functional, nn
+from ._kernels.output_cache import clear as clear_output_cache
+from ._kernels.output_cache import set_limit as set_output_cache_limit
 from ._utils import enable_checks
 from .errors import TorchskinError
 from .io import Character, load
@@ -15,9 +17,11 @@ __all__ = [
     "Character",
     "TorchskinError",
     "__version__",
+    "clear_output_cache",
     "enable_checks",
     "errors",
     "functional",
     "load",
     "nn",
+    "set_output_cache_limit",
 ]

@@ -33,6 +33,8 @@ from pathlib import Path
 
 import torch
 
+from . import output_cache
+
 __all__ = [
     "available",
     "inference_available",
@@ -282,8 +284,12 @@ _HUGE_OUTPUT_BYTES = 16 << 20
 
 
 def _empty_output(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
-    """A fresh output buffer; a large one on huge pages, so first touches fault 512x less."""
-    out = torch.empty(shape, dtype=dtype)
+    """An output buffer the kernel overwrites in full: a large one from the output cache (the
+    block of a freed output of the same size, its pages already mapped) or on huge pages, so
+    first touches fault 512x less."""
+    out = output_cache.empty(shape, dtype)
+    if out is None:
+        out = torch.empty(shape, dtype=dtype)
     size = out.numel() * out.element_size()
     if size >= _HUGE_OUTPUT_BYTES:
         _library().advise_huge_pages(out.data_ptr(), size)
