@@ -226,7 +226,7 @@ def _dqs_grads(verts, weights, indices, transforms, upstream, pivot, kernels):  
 @pytest.mark.parametrize(
     ("poses", "influences", "rigid"),
     [(1, 4, False), (3, 4, False), (16, 4, False), (21, 4, False), (17, 10, False),
-     (16, 4, True), (21, 4, True)],
+     (1, 4, True), (16, 4, True), (21, 4, True)],
 )  # fmt: skip
 def test_dqs_kernel_gradients_match_torch_path(
     pivot: str, poses: int, influences: int, rigid: bool, dtype, generator

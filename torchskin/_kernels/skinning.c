@@ -1448,6 +1448,9 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *re
                 const int full = pw == 16 && nb == 16;                                            \
                 if (K > DQS_STORED_K) { DQS_BACKWARD_BLOCK(REAL, nb, 0, 0) }                      \
                 else if (rigid && full) { DQS_BACKWARD_FULL_RIGID_##REAL }                        \
+                /* one pose: W a constant 1, so the pose loops vanish (3x at 100k x 1, Zen 3) */  \
+                else if (rigid && nb == 1) { DQS_BACKWARD_BLOCK(REAL, 1, 1, 1) }                  \
+                else if (nb == 1) { DQS_BACKWARD_BLOCK(REAL, 1, 1, 0) }                           \
                 else if (rigid) { DQS_BACKWARD_BLOCK(REAL, nb, 1, 1) }                            \
                 else if (full) { DQS_BACKWARD_BLOCK(REAL, 16, 1, 0) }                             \
                 else { DQS_BACKWARD_BLOCK(REAL, nb, 1, 0) }                                       \
