@@ -418,6 +418,92 @@ LBS_FORWARD_FEW(lbs_forward_few_f64, double, LBS_FEW_VERTEX(double))
             }                                                                                     \
         }
 
+#if defined(__AVX2__) && defined(__FMA__) && !defined(__AVX512F__)
+/* LBS_BACKWARD_BLOCK for float32 and W = 16 or 32 poses with AVX2 intrinsics, 8 poses per
+ * register: each influence's weight gradient summed in one register (reduced once), the
+ * transform gradient added in place, no accumulator arrays (GCC's form: 2.6-3.5x the
+ * forward's time at SMPL x 128 on Zen 3). The sums over the poses differ from it by round-off. */
+#define LBS_BACKWARD_AVX2(W)                                                                      \
+static inline void lbs_backward_avx2_##W(int64_t v0, int64_t v1, int64_t K, int64_t pw,         \
+                                         const float *rest, const float *weights,               \
+                                         const int64_t *indices, const float *table,            \
+                                         float g[VB][3][PB], float *grad_weights,               \
+                                         float *grad_rest, float *mine)                         \
+{                                                                                                 \
+    enum { Q = (W) / 8 };                                                                         \
+    for (int64_t v = v0; v < v1; ++v) {                                                           \
+        const float x = rest[3 * v], y = rest[3 * v + 1], z = rest[3 * v + 2];                    \
+        const __m256 vx = _mm256_set1_ps(x), vy = _mm256_set1_ps(y), vz = _mm256_set1_ps(z);      \
+        float rx = 0, ry = 0, rz = 0;                                                             \
+        for (int64_t k = 0; k < K; ++k) {                                                         \
+            const float w = weights[v * K + k];                                                   \
+            const float *t = table + indices[v * K + k] * 12 * pw;                                \
+            if (grad_weights) {                                                                   \
+                __m256 sum = _mm256_setzero_ps();                                                 \
+                for (int q = 0; q < Q; ++q)                                                       \
+                    for (int c = 0; c < 3; ++c) {                                                 \
+                        const float *r = t + 4 * c * pw + 8 * q;                                  \
+                        __m256 row = _mm256_fmadd_ps(vx, _mm256_loadu_ps(r),                      \
+                                                     _mm256_loadu_ps(r + 3 * pw));                \
+                        row = _mm256_fmadd_ps(vy, _mm256_loadu_ps(r + pw), row);                  \
+                        row = _mm256_fmadd_ps(vz, _mm256_loadu_ps(r + 2 * pw), row);              \
+                        sum = _mm256_fmadd_ps(_mm256_loadu_ps(&g[v - v0][c][8 * q]), row, sum);   \
+                    }                                                                             \
+                __m128 half = _mm_add_ps(_mm256_castps256_ps128(sum),                             \
+                                         _mm256_extractf128_ps(sum, 1));                          \
+                half = _mm_add_ps(half, _mm_movehl_ps(half, half));                               \
+                half = _mm_add_ss(half, _mm_movehdup_ps(half));                                   \
+                grad_weights[v * K + k] += _mm_cvtss_f32(half);                                   \
+            }                                                                                     \
+            if (w == 0) continue;                                                                 \
+            if (grad_rest) {                                                                      \
+                __m256 sx = _mm256_setzero_ps(), sy = sx, sz = sx;                                \
+                for (int q = 0; q < Q; ++q)                                                       \
+                    for (int c = 0; c < 3; ++c) {                                                 \
+                        const float *r = t + 4 * c * pw + 8 * q;                                  \
+                        const __m256 gc = _mm256_loadu_ps(&g[v - v0][c][8 * q]);                  \
+                        sx = _mm256_fmadd_ps(_mm256_loadu_ps(r), gc, sx);                         \
+                        sy = _mm256_fmadd_ps(_mm256_loadu_ps(r + pw), gc, sy);                    \
+                        sz = _mm256_fmadd_ps(_mm256_loadu_ps(r + 2 * pw), gc, sz);                \
+                    }                                                                             \
+                float part[3];                                                                    \
+                const __m256 sums[3] = {sx, sy, sz};                                              \
+                for (int c = 0; c < 3; ++c) {                                                     \
+                    __m128 half = _mm_add_ps(_mm256_castps256_ps128(sums[c]),                     \
+                                             _mm256_extractf128_ps(sums[c], 1));                  \
+                    half = _mm_add_ps(half, _mm_movehl_ps(half, half));                           \
+                    half = _mm_add_ss(half, _mm_movehdup_ps(half));                               \
+                    part[c] = _mm_cvtss_f32(half);                                                \
+                }                                                                                 \
+                rx += w * part[0]; ry += w * part[1]; rz += w * part[2];                          \
+            }                                                                                     \
+            if (!mine) continue;                                                                  \
+            float *m = mine + indices[v * K + k] * 12 * pw;                                       \
+            const __m256 coef[4] = {_mm256_set1_ps(w * x), _mm256_set1_ps(w * y),                 \
+                                    _mm256_set1_ps(w * z), _mm256_set1_ps(w)};                    \
+            for (int q = 0; q < Q; ++q)                                                           \
+                for (int c = 0; c < 3; ++c) {                                                     \
+                    const __m256 gc = _mm256_loadu_ps(&g[v - v0][c][8 * q]);                      \
+                    for (int i = 0; i < 4; ++i) {                                                 \
+                        float *o = m + (4 * c + i) * pw + 8 * q;                                  \
+                        _mm256_storeu_ps(o, _mm256_fmadd_ps(coef[i], gc, _mm256_loadu_ps(o)));    \
+                    }                                                                             \
+                }                                                                                 \
+        }                                                                                         \
+        if (grad_rest) { grad_rest[3 * v] += rx; grad_rest[3 * v + 1] += ry;                      \
+                         grad_rest[3 * v + 2] += rz; }                                            \
+    }                                                                                             \
+}
+LBS_BACKWARD_AVX2(16)
+LBS_BACKWARD_AVX2(32)
+#define LBS_BACKWARD_FULL_float(W)                                                                \
+    lbs_backward_avx2_##W(v0, v1, K, pw, rest, weights, indices, table, g, grad_weights,         \
+                          grad_rest, mine ? mine + (b0 / pw) * J * 12 * pw : NULL);
+#else
+#define LBS_BACKWARD_FULL_float(W) LBS_BACKWARD_BLOCK(float, W)
+#endif
+#define LBS_BACKWARD_FULL_double(W) LBS_BACKWARD_BLOCK(double, W)
+
 #define LBS_BACKWARD(NAME, REAL, TILES)                                                            \
 void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *rest, const REAL *weights,      \
           const int64_t *indices, const REAL *affine, const REAL *grad_out, REAL *grad_affine,     \
@@ -436,8 +522,8 @@ void NAME(int64_t V, int64_t K, int64_t J, int64_t B, int64_t pw, const REAL *re
             for (int64_t blk = 0; blk < blocks; ++blk) {                                          \
                 int64_t v0 = blk * VB, v1 = v0 + VB < V ? v0 + VB : V;                            \
                 BACKWARD_BLOCK_START(REAL, TILES)                                                 \
-                if (pw == 32 && nb == 32) { LBS_BACKWARD_BLOCK(REAL, 32) }                        \
-                else if (pw == 16 && nb == 16) { LBS_BACKWARD_BLOCK(REAL, 16) }                   \
+                if (pw == 32 && nb == 32) { LBS_BACKWARD_FULL_##REAL(32) }                        \
+                else if (pw == 16 && nb == 16) { LBS_BACKWARD_FULL_##REAL(16) }                   \
                 else { LBS_BACKWARD_BLOCK(REAL, nb) }                                             \
             }                                                                                     \
         }                                                                                         \
