@@ -100,6 +100,37 @@ static inline void transpose8_f32(__m256 r[8])
 }
 
 #endif
+#if defined(__AVX2__) && defined(__FMA__)
+/* Eight poses' antipodality test of an influence with rotation quaternion rows r0..r3: -0.0 in
+ * the lanes where its dot with the running blend q0..q3 (or, without the running pivot, with
+ * the pivot's rows at p, pose stride pw) is negative, else 0 (NaN and -0: 0), to flip a weight's
+ * sign with one xor; DQS_BLOCK's `d < 0 ? -w : w`, the dot in its order. */
+static inline __m256 dqs_flip_avx2(int running, const float *p, int64_t pw, __m256 q0, __m256 q1,
+                                   __m256 q2, __m256 q3, __m256 r0, __m256 r1, __m256 r2,
+                                   __m256 r3)
+{
+    __m256 d;
+    if (running) {
+        d = _mm256_fmadd_ps(q1, r1, _mm256_mul_ps(q0, r0));
+        d = _mm256_fmadd_ps(q3, r3, _mm256_fmadd_ps(q2, r2, d));
+    } else {
+        d = _mm256_fmadd_ps(_mm256_loadu_ps(p + pw), r1, _mm256_mul_ps(_mm256_loadu_ps(p), r0));
+        d = _mm256_fmadd_ps(_mm256_loadu_ps(p + 2 * pw), r2, d);
+        d = _mm256_fmadd_ps(_mm256_loadu_ps(p + 3 * pw), r3, d);
+    }
+    return _mm256_and_ps(_mm256_cmp_ps(d, _mm256_setzero_ps(), _CMP_LT_OQ),
+                         _mm256_set1_ps(-0.0f));
+}
+
+/* The sum of a register's eight lanes. */
+static inline float hsum8_avx2(__m256 x)
+{
+    __m128 half = _mm_add_ps(_mm256_castps256_ps128(x), _mm256_extractf128_ps(x, 1));
+    half = _mm_add_ps(half, _mm_movehl_ps(half, half));
+    return _mm_cvtss_f32(_mm_add_ss(half, _mm_movehdup_ps(half)));
+}
+
+#endif
 #ifdef TRANSPOSE8_ONLY
 /* The same with 8x8 tiles of AVX2 registers: LBS at 16 and 128 poses 0.90x the time of the
  * scalar loop (Zen 3). */
@@ -449,11 +480,7 @@ static inline void lbs_backward_avx2_##W(int64_t v0, int64_t v1, int64_t K, int6
                         row = _mm256_fmadd_ps(vz, _mm256_loadu_ps(r + 2 * pw), row);              \
                         sum = _mm256_fmadd_ps(_mm256_loadu_ps(&g[v - v0][c][8 * q]), row, sum);   \
                     }                                                                             \
-                __m128 half = _mm_add_ps(_mm256_castps256_ps128(sum),                             \
-                                         _mm256_extractf128_ps(sum, 1));                          \
-                half = _mm_add_ps(half, _mm_movehl_ps(half, half));                               \
-                half = _mm_add_ss(half, _mm_movehdup_ps(half));                                   \
-                grad_weights[v * K + k] += _mm_cvtss_f32(half);                                   \
+                grad_weights[v * K + k] += hsum8_avx2(sum);                                       \
             }                                                                                     \
             if (w == 0) continue;                                                                 \
             if (grad_rest) {                                                                      \
@@ -466,16 +493,7 @@ static inline void lbs_backward_avx2_##W(int64_t v0, int64_t v1, int64_t K, int6
                         sy = _mm256_fmadd_ps(_mm256_loadu_ps(r + pw), gc, sy);                    \
                         sz = _mm256_fmadd_ps(_mm256_loadu_ps(r + 2 * pw), gc, sz);                \
                     }                                                                             \
-                float part[3];                                                                    \
-                const __m256 sums[3] = {sx, sy, sz};                                              \
-                for (int c = 0; c < 3; ++c) {                                                     \
-                    __m128 half = _mm_add_ps(_mm256_castps256_ps128(sums[c]),                     \
-                                             _mm256_extractf128_ps(sums[c], 1));                  \
-                    half = _mm_add_ps(half, _mm_movehl_ps(half, half));                           \
-                    half = _mm_add_ss(half, _mm_movehdup_ps(half));                               \
-                    part[c] = _mm_cvtss_f32(half);                                                \
-                }                                                                                 \
-                rx += w * part[0]; ry += w * part[1]; rz += w * part[2];                          \
+                rx += w * hsum8_avx2(sx); ry += w * hsum8_avx2(sy); rz += w * hsum8_avx2(sz);   \
             }                                                                                     \
             if (!mine) continue;                                                                  \
             float *m = mine + indices[v * K + k] * 12 * pw;                                       \
@@ -652,7 +670,7 @@ static inline void dqs_block_rigid_avx2(int64_t v0, int64_t v1, int64_t K, int64
                                         float eps, float acc[VB][3][PB])
 {
     typedef float Vec8 __attribute__((vector_size(32)));
-    const __m256 zero = _mm256_setzero_ps(), negative = _mm256_set1_ps(-0.0f);
+    const __m256 zero = _mm256_setzero_ps();
     const Vec8 floor_ = (Vec8)_mm256_set1_ps(eps);
     for (int64_t v = v0; v < v1; ++v) {
         const float *pivot = running ? NULL : rtable + pivots[v] * 4 * pw;
@@ -668,20 +686,9 @@ static inline void dqs_block_rigid_avx2(int64_t v0, int64_t v1, int64_t K, int64
                 const float *r = rtable + j * 4 * pw + h, *g = dtable + j * 4 * pw + h;
                 const __m256 r0 = _mm256_loadu_ps(r), r1 = _mm256_loadu_ps(r + pw);
                 const __m256 r2 = _mm256_loadu_ps(r + 2 * pw), r3 = _mm256_loadu_ps(r + 3 * pw);
-                __m256 d;
-                if (running) {
-                    d = _mm256_fmadd_ps(q1, r1, _mm256_mul_ps(q0, r0));
-                    d = _mm256_fmadd_ps(q3, r3, _mm256_fmadd_ps(q2, r2, d));
-                } else {
-                    const float *p = pivot + h;
-                    d = _mm256_fmadd_ps(_mm256_loadu_ps(p + pw), r1,
-                                        _mm256_mul_ps(_mm256_loadu_ps(p), r0));
-                    d = _mm256_fmadd_ps(_mm256_loadu_ps(p + 2 * pw), r2, d);
-                    d = _mm256_fmadd_ps(_mm256_loadu_ps(p + 3 * pw), r3, d);
-                }
-                /* d < 0 ? -w : w (NaN and -0: w) */
                 const __m256 s = _mm256_xor_ps(
-                    _mm256_set1_ps(w), _mm256_and_ps(_mm256_cmp_ps(d, zero, _CMP_LT_OQ), negative));
+                    _mm256_set1_ps(w), dqs_flip_avx2(running, pivot + h, pw, q0, q1, q2, q3, r0,
+                                                     r1, r2, r3));
                 q0 = _mm256_fmadd_ps(s, r0, q0); q1 = _mm256_fmadd_ps(s, r1, q1);
                 q2 = _mm256_fmadd_ps(s, r2, q2); q3 = _mm256_fmadd_ps(s, r3, q3);
                 q4 = _mm256_fmadd_ps(s, _mm256_loadu_ps(g), q4);
@@ -1371,7 +1378,7 @@ static inline void dqs_backward_rigid_avx2(int64_t v0, int64_t v1, int64_t K, in
 {
     typedef float Vec8 __attribute__((vector_size(32)));
     typedef int32_t Int8 __attribute__((vector_size(32)));
-    const __m256 zero = _mm256_setzero_ps(), negative = _mm256_set1_ps(-0.0f);
+    const __m256 zero = _mm256_setzero_ps();
     const Vec8 floor_ = (Vec8)_mm256_set1_ps(eps);
     for (int64_t v = v0; v < v1; ++v) {
         const float *pivot = rtable + pivots[v] * 4 * pw; /* read only without the running pivot */
@@ -1391,18 +1398,8 @@ static inline void dqs_backward_rigid_avx2(int64_t v0, int64_t v1, int64_t K, in
                 const float *r = rtable + j * 4 * pw + h, *G = dtable + j * 16 * pw + h;
                 const __m256 r0 = _mm256_loadu_ps(r), r1 = _mm256_loadu_ps(r + pw);
                 const __m256 r2 = _mm256_loadu_ps(r + 2 * pw), r3 = _mm256_loadu_ps(r + 3 * pw);
-                __m256 d;
-                if (running) {
-                    d = _mm256_fmadd_ps(q1, r1, _mm256_mul_ps(q0, r0));
-                    d = _mm256_fmadd_ps(q3, r3, _mm256_fmadd_ps(q2, r2, d));
-                } else {
-                    const float *p = pivot + h;
-                    d = _mm256_fmadd_ps(_mm256_loadu_ps(p + pw), r1,
-                                        _mm256_mul_ps(_mm256_loadu_ps(p), r0));
-                    d = _mm256_fmadd_ps(_mm256_loadu_ps(p + 2 * pw), r2, d);
-                    d = _mm256_fmadd_ps(_mm256_loadu_ps(p + 3 * pw), r3, d);
-                }
-                const __m256 flip = _mm256_and_ps(_mm256_cmp_ps(d, zero, _CMP_LT_OQ), negative);
+                const __m256 flip = dqs_flip_avx2(running, pivot + h, pw, q0, q1, q2, q3, r0, r1,
+                                                  r2, r3);
                 const __m256 s = _mm256_xor_ps(_mm256_set1_ps(w), flip);
                 sg[k] = _mm256_xor_ps(_mm256_set1_ps(1.0f), flip);
                 for (int c = 0; c < 4; ++c) gx[k][c] = _mm256_loadu_ps(G + (4 * c + 3) * pw);
@@ -1478,14 +1475,9 @@ static inline void dqs_backward_rigid_avx2(int64_t v0, int64_t v1, int64_t K, in
                 }
             }
             if (grad_rest) {
-                const Vec8 part[3] = {pl0, pl1, pl2};
-                for (int c = 0; c < 3; ++c) {
-                    __m128 sum = _mm_add_ps(_mm256_castps256_ps128((__m256)part[c]),
-                                            _mm256_extractf128_ps((__m256)part[c], 1));
-                    sum = _mm_add_ps(sum, _mm_movehl_ps(sum, sum));
-                    sum = _mm_add_ss(sum, _mm_movehdup_ps(sum));
-                    rest_grad[c] += _mm_cvtss_f32(sum);
-                }
+                rest_grad[0] += hsum8_avx2((__m256)pl0);
+                rest_grad[1] += hsum8_avx2((__m256)pl1);
+                rest_grad[2] += hsum8_avx2((__m256)pl2);
             }
         }
         if (grad_rest) {
@@ -1493,13 +1485,7 @@ static inline void dqs_backward_rigid_avx2(int64_t v0, int64_t v1, int64_t K, in
             grad_rest[3 * v + 2] += rest_grad[2];
         }
         if (grad_weights)
-            for (int64_t k = 0; k < K; ++k) {
-                __m128 sum = _mm_add_ps(_mm256_castps256_ps128(weight_grad[k]),
-                                        _mm256_extractf128_ps(weight_grad[k], 1));
-                sum = _mm_add_ps(sum, _mm_movehl_ps(sum, sum));
-                sum = _mm_add_ss(sum, _mm_movehdup_ps(sum));
-                grad_weights[v * K + k] += _mm_cvtss_f32(sum);
-            }
+            for (int64_t k = 0; k < K; ++k) grad_weights[v * K + k] += hsum8_avx2(weight_grad[k]);
     }
 }
 #define DQS_BACKWARD_FULL_RIGID_float                                                             \
