@@ -94,7 +94,7 @@ def empty(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor | None:
     """An uninitialised CPU tensor for an output the caller overwrites in full, on a reused
     block where one is idle; None where the cache does not apply (small outputs, a limit below
     the size): then allocate as usual."""
-    size = math.prod(shape) * torch.empty((), dtype=dtype).element_size()
+    size = math.prod(shape) * dtype.itemsize
     if size < MIN_BYTES or size > _LIMIT[0]:
         return None
     with _LOCK:
