@@ -169,6 +169,8 @@ def _declare(library: ctypes.CDLL) -> None:
             [i64] * 3 + [ptr] * 5 + [real] + [ptr] * 2 + [cint]
         )
         getattr(library, f"hrbf_eval_coefficients_{suffix}").restype = cint
+        getattr(library, f"hrbf_pack_{suffix}").argtypes = [i64] * 2 + [ptr] * 4
+        getattr(library, f"hrbf_pack_{suffix}").restype = None
         getattr(library, f"fk_forward_{suffix}").restype = None
         getattr(library, f"dqs_forward_rigid_{suffix}").argtypes = getattr(
             library, f"dqs_forward_{suffix}"
@@ -738,10 +740,15 @@ def fk_forward(local: torch.Tensor, parents: torch.Tensor, reference) -> torch.T
 
 def hrbf_table(centers: torch.Tensor, alpha: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
     """The kernels' HRBF centre table ``(F, 8, N)``: rows ``cx, cy, cz, alpha, 3 alpha,
-    3 beta`` of centres ``(F, N, 3)``, ``alpha (F, N)``, ``beta (F, N, 3)`` (the factors of 3 of
-    the r^3 kernel's derivatives, multiplied once here instead of per term)."""
-    rows = [centers, alpha.unsqueeze(-1), 3 * alpha.unsqueeze(-1), 3 * beta]
-    return torch.cat(rows, dim=-1).transpose(1, 2).contiguous()
+    3 beta`` of centres ``(F, N, 3)``, ``alpha (F, N)``, ``beta (F, N, 3)`` (``hrbf_pack`` in
+    implicit_body.h, which ``hrbf_forward``'s C call also uses)."""
+    fields, count = alpha.shape
+    inputs = [t.contiguous() for t in (centers, alpha, beta)]
+    table = torch.empty((fields, 8, count), dtype=alpha.dtype)
+    getattr(_library(), f"hrbf_pack_{_suffix(alpha.dtype)}")(
+        fields, count, *(t.data_ptr() for t in inputs), table.data_ptr()
+    )
+    return table
 
 
 def hrbf_forward(

@@ -80,17 +80,12 @@ void SFX(hrbf_eval)(int64_t F, int64_t M, int64_t N, const REAL *points, const R
     }
 }
 
-/* hrbf_eval from the coefficients as they are, centres (F, N, 3), alpha (F, N), beta (F, N, 3):
- * the centre table (hrbf_lanes's rows cx, cy, cz, alpha, 3 alpha, 3 beta) built here, as
- * torchskin._kernels.hrbf_table does, saves the half-dozen tensor operations of a call (a
- * third of a 100-centre, 7k-point call). Returns 0, or -1 when out of memory. */
-int SFX(hrbf_eval_coefficients)(int64_t F, int64_t M, int64_t N, const REAL *points,
-                                const REAL *centers, const REAL *alpha, const REAL *beta,
-                                const REAL *poly, REAL tiny, REAL *value, REAL *grad,
-                                int threads)
+/* The HRBF centre table soa (F, 8, N) (hrbf_lanes's rows cx, cy, cz, alpha, 3 alpha, 3 beta; the
+ * factors of 3 of the r^3 kernel's derivatives multiplied once here instead of per term) of
+ * centres (F, N, 3), alpha (F, N), beta (F, N, 3): torchskin._kernels.hrbf_table. */
+void SFX(hrbf_pack)(int64_t F, int64_t N, const REAL *centers, const REAL *alpha,
+                    const REAL *beta, REAL *soa)
 {
-    REAL *soa = (REAL *)malloc(sizeof(REAL) * (size_t)(8 * F * N + 1));
-    if (!soa) return -1;
     for (int64_t f = 0; f < F; ++f)
         for (int64_t j = 0; j < N; ++j) {
             REAL *s = soa + f * 8 * N + j;
@@ -102,6 +97,19 @@ int SFX(hrbf_eval_coefficients)(int64_t F, int64_t M, int64_t N, const REAL *poi
             s[3 * N] = alpha[at];
             s[4 * N] = 3 * alpha[at];
         }
+}
+
+/* hrbf_eval from the coefficients as they are (hrbf_pack's inputs): the table built here saves
+ * the tensor operations of a call (a tenth of a 100-centre, 7k-point call). Returns 0, or -1
+ * when out of memory. */
+int SFX(hrbf_eval_coefficients)(int64_t F, int64_t M, int64_t N, const REAL *points,
+                                const REAL *centers, const REAL *alpha, const REAL *beta,
+                                const REAL *poly, REAL tiny, REAL *value, REAL *grad,
+                                int threads)
+{
+    REAL *soa = (REAL *)malloc(sizeof(REAL) * (size_t)(8 * F * N + 1));
+    if (!soa) return -1;
+    SFX(hrbf_pack)(F, N, centers, alpha, beta, soa);
     SFX(hrbf_eval)(F, M, N, points, soa, poly, tiny, value, grad, threads);
     free(soa);
     return 0;

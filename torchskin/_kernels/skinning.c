@@ -122,6 +122,31 @@ static inline __m256 dqs_flip_avx2(int running, const float *p, int64_t pw, __m2
                          _mm256_set1_ps(-0.0f));
 }
 
+typedef float Vec8f __attribute__((vector_size(32)));
+
+/* DQS's closed form at eight poses (DQS_BLOCK's formulas, in its order): from the blended real
+ * part a0, d and dual part ae, e at rest point p, n2 = |b0|^2, scale = 2 / max(n2, eps) (eps
+ * where n2 is NaN, as DQS_BLOCK's n2 > eps ? n2 : eps), u = d x p + a0 p + e and
+ * o = d x u + a0 e - ae d; the skinned point is p + scale o. */
+typedef struct { Vec8f n2, scale, ux, uy, uz, ox, oy, oz; } DqsTerms8;
+static inline DqsTerms8 dqs_terms_avx2(__m256 q0, __m256 q1, __m256 q2, __m256 q3, __m256 q4,
+                                       __m256 q5, __m256 q6, __m256 q7, Vec8f x, Vec8f y,
+                                       Vec8f z, Vec8f floor_)
+{
+    const Vec8f a0 = (Vec8f)q0, dx = (Vec8f)q1, dy = (Vec8f)q2, dz = (Vec8f)q3;
+    const Vec8f ae = (Vec8f)q4, ex = (Vec8f)q5, ey = (Vec8f)q6, ez = (Vec8f)q7;
+    DqsTerms8 t;
+    t.n2 = a0 * a0 + dx * dx + dy * dy + dz * dz;
+    t.scale = 2 / (Vec8f)_mm256_max_ps((__m256)t.n2, (__m256)floor_);
+    t.ux = dy * z - dz * y + a0 * x + ex;
+    t.uy = dz * x - dx * z + a0 * y + ey;
+    t.uz = dx * y - dy * x + a0 * z + ez;
+    t.ox = dy * t.uz - dz * t.uy + a0 * ex - ae * dx;
+    t.oy = dz * t.ux - dx * t.uz + a0 * ey - ae * dy;
+    t.oz = dx * t.uy - dy * t.ux + a0 * ez - ae * dz;
+    return t;
+}
+
 /* The sum of a register's eight lanes. */
 static inline float hsum8_avx2(__m256 x)
 {
@@ -696,20 +721,10 @@ static inline void dqs_block_rigid_avx2(int64_t v0, int64_t v1, int64_t K, int64
                 q6 = _mm256_fmadd_ps(s, _mm256_loadu_ps(g + 2 * pw), q6);
                 q7 = _mm256_fmadd_ps(s, _mm256_loadu_ps(g + 3 * pw), q7);
             }
-            const Vec8 a0 = (Vec8)q0, dx = (Vec8)q1, dy = (Vec8)q2, dz = (Vec8)q3;
-            const Vec8 ae = (Vec8)q4, ex = (Vec8)q5, ey = (Vec8)q6, ez = (Vec8)q7;
-            const Vec8 n2 = a0 * a0 + dx * dx + dy * dy + dz * dz;
-            /* max(n2, eps): eps where n2 is NaN, as DQS_BLOCK's n2 > eps ? n2 : eps */
-            const Vec8 scale = 2 / (Vec8)_mm256_max_ps((__m256)n2, (__m256)floor_);
-            const Vec8 ux = dy * z - dz * y + a0 * x + ex;
-            const Vec8 uy = dz * x - dx * z + a0 * y + ey;
-            const Vec8 uz = dx * y - dy * x + a0 * z + ez;
-            _mm256_storeu_ps(&acc[v - v0][0][h],
-                             (__m256)(x + scale * (dy * uz - dz * uy + a0 * ex - ae * dx)));
-            _mm256_storeu_ps(&acc[v - v0][1][h],
-                             (__m256)(y + scale * (dz * ux - dx * uz + a0 * ey - ae * dy)));
-            _mm256_storeu_ps(&acc[v - v0][2][h],
-                             (__m256)(z + scale * (dx * uy - dy * ux + a0 * ez - ae * dz)));
+            const DqsTerms8 t = dqs_terms_avx2(q0, q1, q2, q3, q4, q5, q6, q7, x, y, z, floor_);
+            _mm256_storeu_ps(&acc[v - v0][0][h], (__m256)(x + t.scale * t.ox));
+            _mm256_storeu_ps(&acc[v - v0][1][h], (__m256)(y + t.scale * t.oy));
+            _mm256_storeu_ps(&acc[v - v0][2][h], (__m256)(z + t.scale * t.oz));
         }
     }
 }
@@ -813,8 +828,6 @@ DQS_FORWARD_FEW(dqs_forward_few_f32, float, 0)
 DQS_FORWARD_FEW(dqs_forward_few_f64, double, 0)
 DQS_FORWARD_FEW(dqs_forward_few_rigid_scalar_f32, float, 1)
 #if defined(__AVX2__) && defined(__FMA__)
-typedef float Vec8f __attribute__((vector_size(32)));
-
 /* float32, rigid bones, few poses: each joint's real part and dual quaternion interleaved in one
  * 8-float row, so an influence is one 256-bit load and one fused multiply-add (the scalar form
  * is bound by its eight loads); eight vertices' blends are then transposed so that the
@@ -1409,16 +1422,11 @@ static inline void dqs_backward_rigid_avx2(int64_t v0, int64_t v1, int64_t K, in
                 q6 = _mm256_fmadd_ps(s, gx[k][2], q6); q7 = _mm256_fmadd_ps(s, gx[k][3], q7);
             }
             /* the closed form, backwards */
+            const DqsTerms8 t = dqs_terms_avx2(q0, q1, q2, q3, q4, q5, q6, q7, x, y, z, floor_);
             const Vec8 a0 = (Vec8)q0, dx = (Vec8)q1, dy = (Vec8)q2, dz = (Vec8)q3;
             const Vec8 ae = (Vec8)q4, ex = (Vec8)q5, ey = (Vec8)q6, ez = (Vec8)q7;
-            const Vec8 n2 = a0 * a0 + dx * dx + dy * dy + dz * dz;
-            const Vec8 sc = 2 / (Vec8)_mm256_max_ps((__m256)n2, (__m256)floor_);
-            const Vec8 ux = dy * z - dz * y + a0 * x + ex;
-            const Vec8 uy = dz * x - dx * z + a0 * y + ey;
-            const Vec8 uz = dx * y - dy * x + a0 * z + ez;
-            const Vec8 ox = dy * uz - dz * uy + a0 * ex - ae * dx;
-            const Vec8 oy = dz * ux - dx * uz + a0 * ey - ae * dy;
-            const Vec8 oz = dx * uy - dy * ux + a0 * ez - ae * dz;
+            const Vec8 n2 = t.n2, sc = t.scale, ux = t.ux, uy = t.uy, uz = t.uz;
+            const Vec8 ox = t.ox, oy = t.oy, oz = t.oz;
             const Vec8 hx = (Vec8)_mm256_loadu_ps(&g[v - v0][0][h]);
             const Vec8 hy = (Vec8)_mm256_loadu_ps(&g[v - v0][1][h]);
             const Vec8 hz = (Vec8)_mm256_loadu_ps(&g[v - v0][2][h]);
