@@ -410,10 +410,10 @@ def test_hrbf_kernel_equals_pytorch_for_odd_and_even_point_counts(count: int, ce
     torch.testing.assert_close(fused[1], plain[1], rtol=0, atol=1e-12)
 
 
-@pytest.mark.parametrize("count", [1, 5, 8, 9, 16, 23])
-def test_hrbf_kernel_float32_in_either_half_of_a_block(count: int) -> None:
-    """float32 blocks of 16 points run as two 8-lane halves with AVX2 (one half when the
-    block's points fit in it): every count gives the float64 values to float32 round-off."""
+@pytest.mark.parametrize("count", [1, 5, 8, 9, 16, 23, 24, 25, 32, 33, 47, 57])
+def test_hrbf_kernel_float32_in_any_part_of_a_block(count: int) -> None:
+    """float32 blocks of 32 points run as four 8-lane parts with AVX2 (fewer when the block's
+    points fit in fewer): every count gives the float64 values to float32 round-off."""
     from torchskin.implicit import HRBF, hrbf_evaluate
 
     g = torch.Generator().manual_seed(100 + count)

@@ -115,50 +115,68 @@ static inline void hrbf_lanes_avx512_f32(const float *s, int64_t N, const float 
     const __m256 cz = _mm256_set1_ps(s[2 * N + j]), al = _mm256_set1_ps(s[3 * N + j]);            \
     const __m256 al3 = _mm256_set1_ps(s[4 * N + j]), ex = _mm256_set1_ps(s[5 * N + j]);           \
     const __m256 ey = _mm256_set1_ps(s[6 * N + j]), ez = _mm256_set1_ps(s[7 * N + j]);
-/* implicit_body.h's hrbf_lanes for float with AVX2: the 16 points as two 8-lane halves, and only
- * the halves that `halves` names (bit 0: lanes 0-7, bit 1: lanes 8-15; the others are left 0). A
- * bone that only some lanes of a block need often needs one half (30% of the HRBF visits on the
- * bench's tube), which then costs half: a frame 0.94x the time of the 16-lane loop (Zen 3). */
-static inline void hrbf_halves_avx2_f32(const float *s, int64_t N, const float *qx,
-                                        const float *qy, const float *qz, float tiny, float *h,
-                                        float *hx, float *hy, float *hz, int halves)
-{
-    const __m256 floor_ = _mm256_set1_ps(tiny);
-    if (halves == 3) {  /* both: each centre's broadcasts shared */
-        const __m256 x0 = _mm256_loadu_ps(qx), y0 = _mm256_loadu_ps(qy), z0 = _mm256_loadu_ps(qz);
-        const __m256 x1 = _mm256_loadu_ps(qx + 8), y1 = _mm256_loadu_ps(qy + 8);
-        const __m256 z1 = _mm256_loadu_ps(qz + 8);
-        __m256 H0 = _mm256_setzero_ps(), GX0 = H0, GY0 = H0, GZ0 = H0;
-        __m256 H1 = H0, GX1 = H0, GY1 = H0, GZ1 = H0;
-        for (int64_t j = 0; j < N; ++j) {
-            HRBF_AVX2_CENTRE
-            HRBF_AVX2_TERMS(x0, y0, z0, H0, GX0, GY0, GZ0)
-            HRBF_AVX2_TERMS(x1, y1, z1, H1, GX1, GY1, GZ1)
-        }
-        _mm256_storeu_ps(h, H0); _mm256_storeu_ps(hx, GX0);
-        _mm256_storeu_ps(hy, GY0); _mm256_storeu_ps(hz, GZ0);
-        _mm256_storeu_ps(h + 8, H1); _mm256_storeu_ps(hx + 8, GX1);
-        _mm256_storeu_ps(hy + 8, GY1); _mm256_storeu_ps(hz + 8, GZ1);
-        return;
+/* P 8-lane parts of points at once, the parts named by at[0 .. P), each centre's broadcasts
+ * shared by the P parts (hrbf_eval's blocks of 32 points as 4 parts: 0.93-0.95x the time of
+ * 16-point blocks as 2, Zen 3). */
+#define HRBF_AVX2_PARTS(P)                                                                        \
+    ALWAYS_INLINE void hrbf_parts##P##_avx2_f32(const float *s, int64_t N, const float *qx,        \
+                                                const float *qy, const float *qz, __m256 floor_, \
+                                                float *h, float *hx, float *hy, float *hz,       \
+                                                const int *at)                                   \
+    {                                                                                             \
+        __m256 X[P], Y[P], Z[P], H[P], GX[P], GY[P], GZ[P];                                       \
+        _Pragma("GCC unroll 4") for (int p = 0; p < P; ++p) {                                    \
+            X[p] = _mm256_loadu_ps(qx + 8 * at[p]); Y[p] = _mm256_loadu_ps(qy + 8 * at[p]);      \
+            Z[p] = _mm256_loadu_ps(qz + 8 * at[p]);                                              \
+            H[p] = GX[p] = GY[p] = GZ[p] = _mm256_setzero_ps();                                   \
+        }                                                                                         \
+        for (int64_t j = 0; j < N; ++j) {                                                         \
+            HRBF_AVX2_CENTRE                                                                      \
+            _Pragma("GCC unroll 4") for (int p = 0; p < P; ++p)                                   \
+                HRBF_AVX2_TERMS(X[p], Y[p], Z[p], H[p], GX[p], GY[p], GZ[p])                     \
+        }                                                                                         \
+        _Pragma("GCC unroll 4") for (int p = 0; p < P; ++p) {                                    \
+            _mm256_storeu_ps(h + 8 * at[p], H[p]); _mm256_storeu_ps(hx + 8 * at[p], GX[p]);      \
+            _mm256_storeu_ps(hy + 8 * at[p], GY[p]); _mm256_storeu_ps(hz + 8 * at[p], GZ[p]);    \
+        }                                                                                         \
     }
-    for (int part = 0; part < 2; ++part) {
-        const int o = 8 * part;
-        __m256 H = _mm256_setzero_ps(), GX = H, GY = H, GZ = H;
-        if (halves >> part & 1) {
-            const __m256 x = _mm256_loadu_ps(qx + o), y = _mm256_loadu_ps(qy + o);
-            const __m256 z = _mm256_loadu_ps(qz + o);
-            for (int64_t j = 0; j < N; ++j) {
-                HRBF_AVX2_CENTRE
-                HRBF_AVX2_TERMS(x, y, z, H, GX, GY, GZ)
-            }
+HRBF_AVX2_PARTS(1)
+HRBF_AVX2_PARTS(2)
+HRBF_AVX2_PARTS(3)
+HRBF_AVX2_PARTS(4)
+/* implicit_body.h's hrbf_lanes for float with AVX2: the points (lanes <= 64) as 8-lane parts,
+ * only the parts whose bit is set in `parts` (the others are left 0), up to 4 at a time. A bone
+ * that only some lanes of a block need often needs one part (30% of the HRBF visits on the
+ * bench's tube with 16-lane blocks), which then costs half: a frame 0.94x the time of the
+ * 16-lane loop. */
+static inline void hrbf_parts_avx2_f32(const float *s, int64_t N, const float *qx,
+                                       const float *qy, const float *qz, float tiny, float *h,
+                                       float *hx, float *hy, float *hz, int parts, int lanes)
+{
+    const __m256 floor_ = _mm256_set1_ps(tiny), zero = _mm256_setzero_ps();
+    int at[8], count = 0;
+    for (int p = 0; p < lanes / 8; ++p) {
+        if (parts >> p & 1) {
+            at[count++] = p;
+        } else {
+            _mm256_storeu_ps(h + 8 * p, zero); _mm256_storeu_ps(hx + 8 * p, zero);
+            _mm256_storeu_ps(hy + 8 * p, zero); _mm256_storeu_ps(hz + 8 * p, zero);
         }
-        _mm256_storeu_ps(h + o, H); _mm256_storeu_ps(hx + o, GX);
-        _mm256_storeu_ps(hy + o, GY); _mm256_storeu_ps(hz + o, GZ);
+    }
+    for (int first = 0; first < count; first += 4) {
+        const int *next = at + first;
+        switch (count - first) {
+        case 1: hrbf_parts1_avx2_f32(s, N, qx, qy, qz, floor_, h, hx, hy, hz, next); break;
+        case 2: hrbf_parts2_avx2_f32(s, N, qx, qy, qz, floor_, h, hx, hy, hz, next); break;
+        case 3: hrbf_parts3_avx2_f32(s, N, qx, qy, qz, floor_, h, hx, hy, hz, next); break;
+        default: hrbf_parts4_avx2_f32(s, N, qx, qy, qz, floor_, h, hx, hy, hz, next);
+        }
     }
 }
 #undef HRBF_AVX2_TERMS
 #undef HRBF_AVX2_CENTRE
-#define HRBF_HALVES hrbf_halves_avx2_f32
+#undef HRBF_AVX2_PARTS
+#define HRBF_PARTS hrbf_parts_avx2_f32
 #endif
 
 #define REAL float
@@ -173,7 +191,7 @@ static inline void hrbf_halves_avx2_f32(const float *s, int64_t N, const float *
 #undef POW
 #undef SFX
 #undef HRBF_LANES
-#undef HRBF_HALVES
+#undef HRBF_PARTS
 
 #define REAL double
 #define BOUND_MARGIN (64 * DBL_EPSILON)

@@ -15,32 +15,35 @@ typedef struct {
 
 /* The points evaluated together, one per SIMD lane (the field and the HRBF loops). */
 #define POINT_BLOCK 16
+/* The points of one hrbf_eval block: 32, as 4 8-lane parts with AVX2 (hrbf_lanes). */
+#define EVAL_BLOCK 32
 
-/* hrbf.py, _evaluate_chunk_direct: the HRBF sums of one field at POINT_BLOCK unit points
- * (qx, qy, qz), over the N centres of its table s (8, N): cx, cy, cz, alpha, 3 alpha,
- * 3 beta (x, y, z). With d = q - c_j, r = max(|d|, sqrt(tiny)), b = 3 beta_j . d:
+/* hrbf.py, _evaluate_chunk_direct: the HRBF sums of one field at `lanes` unit points
+ * (qx, qy, qz; a multiple of 16), over the N centres of its table s (8, N): cx, cy, cz, alpha,
+ * 3 alpha, 3 beta (x, y, z). With d = q - c_j, r = max(|d|, sqrt(tiny)), b = 3 beta_j . d:
  * h += r (alpha_j r^2 + b), grad += (3 alpha_j r + b / r) d + 3 beta_j r (the polynomial part is
- * the caller's). HRBF_LANES, where defined, replaces the loop (float with AVX-512, implicit.c),
- * and HRBF_HALVES (float with AVX2) evaluates only the 8-lane halves that `halves` names (bit 0:
- * lanes 0-7, bit 1: lanes 8-15); the others evaluate every lane. */
+ * the caller's). HRBF_LANES, where defined, replaces the loop 16 points at a time (float with
+ * AVX-512, implicit.c), and HRBF_PARTS (float with AVX2) evaluates only the 8-lane parts whose
+ * bit is set in `parts` (bit p: lanes 8p .. 8p + 7), leaving the others 0; the others evaluate
+ * every lane. */
 static inline void SFX(hrbf_lanes)(const REAL *s, int64_t N, const REAL *qx, const REAL *qy,
                                    const REAL *qz, REAL tiny, REAL *h, REAL *hx, REAL *hy,
-                                   REAL *hz, int halves)
+                                   REAL *hz, int parts, int lanes)
 {
-#if defined(HRBF_HALVES)
-    HRBF_HALVES(s, N, qx, qy, qz, tiny, h, hx, hy, hz, halves);
+#if defined(HRBF_PARTS)
+    HRBF_PARTS(s, N, qx, qy, qz, tiny, h, hx, hy, hz, parts, lanes);
 #elif defined(HRBF_LANES)
-    (void)halves;
-    HRBF_LANES(s, N, qx, qy, qz, tiny, h, hx, hy, hz);
+    (void)parts;
+    for (int at = 0; at < lanes; at += 16)
+        HRBF_LANES(s, N, qx + at, qy + at, qz + at, tiny, h + at, hx + at, hy + at, hz + at);
 #else
-    (void)halves;
-    enum { L = POINT_BLOCK };
-    for (int l = 0; l < L; ++l) h[l] = hx[l] = hy[l] = hz[l] = 0;
+    (void)parts;
+    for (int l = 0; l < lanes; ++l) h[l] = hx[l] = hy[l] = hz[l] = 0;
     for (int64_t j = 0; j < N; ++j) {
         const REAL cx = s[j], cy = s[N + j], cz = s[2 * N + j], al = s[3 * N + j];
         const REAL al3 = s[4 * N + j], ex = s[5 * N + j], ey = s[6 * N + j], ez = s[7 * N + j];
 #pragma omp simd
-        for (int l = 0; l < L; ++l) {
+        for (int l = 0; l < lanes; ++l) {
             REAL dx = qx[l] - cx, dy = qy[l] - cy, dz = qz[l] - cz;
             REAL r2 = dx * dx + dy * dy + dz * dz;
             r2 = r2 > tiny ? r2 : tiny;
@@ -58,18 +61,18 @@ static inline void SFX(hrbf_lanes)(const REAL *s, int64_t N, const REAL *qx, con
 void SFX(hrbf_eval)(int64_t F, int64_t M, int64_t N, const REAL *points, const REAL *soa,
                     const REAL *poly, REAL tiny, REAL *value, REAL *grad, int threads)
 {
-    const int64_t groups = (M + POINT_BLOCK - 1) / POINT_BLOCK;
+    enum { L = EVAL_BLOCK };
+    const int64_t groups = (M + L - 1) / L;
 #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
     for (int64_t fg = 0; fg < F * groups; ++fg) {
-        const int64_t f = fg / groups, m0 = (fg % groups) * POINT_BLOCK;
-        const int count = (int)(M - m0 < POINT_BLOCK ? M - m0 : POINT_BLOCK);
+        const int64_t f = fg / groups, m0 = (fg % groups) * L;
+        const int count = (int)(M - m0 < L ? M - m0 : L);
         const REAL *pts = points + 3 * (f * M + m0), *pl = poly + 4 * f;
-        REAL q[3][POINT_BLOCK] = {{0}}, h[POINT_BLOCK], hx[POINT_BLOCK], hy[POINT_BLOCK];
-        REAL hz[POINT_BLOCK];
+        REAL q[3][L] = {{0}}, h[L], hx[L], hy[L], hz[L];
         for (int l = 0; l < count; ++l)
             for (int c = 0; c < 3; ++c) q[c][l] = pts[3 * l + c];
         SFX(hrbf_lanes)(soa + f * 8 * N, N, q[0], q[1], q[2], tiny, h, hx, hy, hz,
-                        count > POINT_BLOCK / 2 ? 3 : 1);
+                        (1 << (count + 7) / 8) - 1, L);
         for (int l = 0; l < count; ++l) {
             const int64_t at = f * M + m0 + l;
             value[at] = h[l] + pl[0] + pl[1] * q[0][l] + pl[2] * q[1][l] + pl[3] * q[2][l];
@@ -273,9 +276,9 @@ ALWAYS_INLINE void SFX(visit_bone)(const SFX(Field) *fd, const SFX(Bounds) *bd, 
         }
     } else {
         const REAL *pl = fd->poly + 4 * k;
-        int halves = 0;
-        for (int l = 0; l < L; ++l) halves |= need[l] ? 1 << (l >= L / 2) : 0;
-        SFX(hrbf_lanes)(fd->soa + k * 8 * N, N, qx, qy, qz, htiny, h, hx, hy, hz, halves);
+        int parts = 0;
+        for (int l = 0; l < L; ++l) parts |= need[l] ? 1 << (l / 8) : 0;
+        SFX(hrbf_lanes)(fd->soa + k * 8 * N, N, qx, qy, qz, htiny, h, hx, hy, hz, parts, L);
 #pragma omp simd
         for (int l = 0; l < L; ++l) {
             h[l] += pl[0] + pl[1] * qx[l] + pl[2] * qy[l] + pl[3] * qz[l];

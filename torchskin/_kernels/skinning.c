@@ -345,17 +345,20 @@ void lbs_forward_few_f32(int64_t V, int64_t K, int64_t J, int64_t B, const float
             const int64_t v0 = group * 8, nv = V - v0 < 8 ? V - v0 : 8;
             __m256 m[8];          /* rows 0 and 1 of each vertex's matrix */
             __m128 last[8];       /* row 2 */
+            /* each matrix accumulated in registers and stored once (zeroing the arrays first
+             * became a memset call and a `rep stos` per group: 0.8x the time without) */
             for (int64_t t = 0; t < 8; ++t) {
-                m[t] = _mm256_setzero_ps();
-                last[t] = _mm_setzero_ps();
-                if (t >= nv) continue;
+                __m256 top = _mm256_setzero_ps();
+                __m128 bottom = _mm_setzero_ps();
                 const int64_t v = v0 + t;
-                for (int64_t k = 0; k < K; ++k) {
+                for (int64_t k = 0; k < (t < nv ? K : 0); ++k) {
                     const float *row = pose + indices[v * K + k] * 16;
                     const float w = weights[v * K + k];
-                    m[t] = _mm256_fmadd_ps(_mm256_set1_ps(w), _mm256_loadu_ps(row), m[t]);
-                    last[t] = _mm_fmadd_ps(_mm_set1_ps(w), _mm_loadu_ps(row + 8), last[t]);
+                    top = _mm256_fmadd_ps(_mm256_set1_ps(w), _mm256_loadu_ps(row), top);
+                    bottom = _mm_fmadd_ps(_mm_set1_ps(w), _mm_loadu_ps(row + 8), bottom);
                 }
+                m[t] = top;
+                last[t] = bottom;
             }
             transpose8_f32(m);  /* m[c] lane t: entry c of vertex t's matrix */
             __m256 r[4];        /* entries 8-11: a 4x4 transpose in each 128-bit half */
