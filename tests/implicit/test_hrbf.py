@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from torchskin.errors import ValueCheckError
+from torchskin.errors import ShapeError, ValueCheckError
 from torchskin.implicit.hrbf import HRBF, fit_hrbf, hrbf_evaluate, hrbf_system
 
 
@@ -176,6 +176,18 @@ def test_hrbf_evaluate_shape_errors():
     hrbf = random_hrbf()
     with pytest.raises(ValueCheckError, match="F=3"):
         hrbf_evaluate(torch.zeros(2, 4, 3, dtype=torch.float64), hrbf)
+    with pytest.raises(ShapeError, match="alpha"):
+        hrbf_evaluate(torch.zeros(3, 4, 3, dtype=torch.float64), hrbf._replace(alpha=hrbf.beta))
+    with pytest.raises(ShapeError, match="points"):
+        hrbf_evaluate(torch.zeros(3, 4, 2, dtype=torch.float64), hrbf)
+    with pytest.raises(ShapeError, match="points"):
+        hrbf_evaluate([[0.0, 0.0, 0.0]], hrbf)
     single = HRBF(*(t[0] for t in hrbf))
-    value, grad = hrbf_evaluate(torch.zeros(4, 3, dtype=torch.float64), single)
+    points = torch.rand(4, 3, dtype=torch.float64)
+    value, grad = hrbf_evaluate(points, single)
     assert value.shape == (4,) and grad.shape == (4, 3)
+    batched = hrbf_evaluate(points[None], HRBF(*(t[:1] for t in hrbf)))
+    assert torch.equal(value, batched[0][0]) and torch.equal(grad, batched[1][0])
+    shared = hrbf_evaluate(points[None], hrbf)  # (1, M, 3): the same points for every HRBF
+    assert shared[0].shape == (3, 4)
+    assert torch.equal(shared[0][0], value) and torch.equal(shared[1][0], grad)

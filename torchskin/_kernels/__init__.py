@@ -758,15 +758,18 @@ def hrbf_forward(
     beta: torch.Tensor,
     poly: torch.Tensor,
     tiny: float,
+    unbatched: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Values ``(F, M)`` and gradients ``(F, M, 3)`` of ``F`` HRBFs (``phi = r^3``) at
     ``points (F, M, 3)``; centres ``(F, N, 3)``, ``alpha (F, N)``, ``beta (F, N, 3)``, ``poly
-    (F, 4)``. Explicit differences (exact near centres); no autograd."""
+    (F, 4)``. Explicit differences (exact near centres); no autograd. ``unbatched`` (F = 1):
+    ``(M,)`` and ``(M, 3)``, the same memory without a view per output."""
     fields, count = points.shape[:2]
     centres = centers.shape[1]
     inputs = [t.contiguous() for t in (points, centers, alpha, beta, poly)]
-    value = torch.empty((fields, count), dtype=points.dtype)
-    grad = torch.empty((fields, count, 3), dtype=points.dtype)
+    lead = () if unbatched else (fields,)
+    value = torch.empty(lead + (count,), dtype=points.dtype)
+    grad = torch.empty(lead + (count, 3), dtype=points.dtype)
     status = getattr(_library(), f"hrbf_eval_coefficients_{_suffix(points.dtype)}")(
         fields,
         count,

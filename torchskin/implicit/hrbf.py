@@ -270,6 +270,39 @@ def _evaluate_chunk_direct(
     return value, grad + poly[..., None, 1:]
 
 
+def _shapes_agree(points: torch.Tensor, hrbf: HRBF) -> bool:
+    """The common case of :func:`_check_shapes`, inline: a call on few points costs tens of
+    microseconds, and the named checks took 10 of them."""
+    centers, alpha, beta, poly = hrbf
+    if not all(isinstance(t, torch.Tensor) for t in (points, *hrbf)) or centers.dim() != 3:
+        return False
+    fields, count, width = centers.shape
+    return (
+        width == 3
+        and alpha.shape == (fields, count)
+        and beta.shape == centers.shape
+        and poly.shape == (fields, 4)
+        and points.dim() == 3
+        and points.shape[2] == 3
+        and points.shape[0] in (1, fields)
+    )
+
+
+def _check_shapes(points: torch.Tensor, hrbf: HRBF) -> None:
+    """ShapeError or ValueCheckError naming the argument whose shape does not fit."""
+    sizes = check_shape("centers", hrbf.centers, ("F", "N", 3))
+    check_shape("alpha", hrbf.alpha, ("F", "N"), sizes)
+    check_shape("beta", hrbf.beta, ("F", "N", 3), sizes)
+    check_shape("poly", hrbf.poly, ("F", 4), sizes)
+    check_shape("points", points, ("G", "M", 3))
+    fields = hrbf.centers.shape[0]
+    if points.shape[0] not in (1, fields):
+        raise ValueCheckError(
+            f"`points` must have shape (F, M, 3) or (1, M, 3) with F={fields}, "
+            f"got {tuple(points.shape)}"
+        )
+
+
 def _use_kernel(points: torch.Tensor, hrbf: HRBF) -> bool:
     """The fused kernel evaluates inference calls on CPU (it has no backward)."""
     tensors = (points, *hrbf)
@@ -296,27 +329,19 @@ def hrbf_evaluate(
     Returns:
         ``(values (F, M), gradients (F, M, 3))`` (unbatched: ``(M,)`` and ``(M, 3)``).
     """
-    single = hrbf.centers.dim() == 2
+    single = isinstance(hrbf.centers, torch.Tensor) and hrbf.centers.dim() == 2
     if single:
         hrbf = HRBF(*(t.unsqueeze(0) for t in hrbf))
-        points = points.unsqueeze(0)
-    sizes = check_shape("centers", hrbf.centers, ("F", "N", 3))
-    check_shape("alpha", hrbf.alpha, ("F", "N"), sizes)
-    check_shape("beta", hrbf.beta, ("F", "N", 3), sizes)
-    check_shape("poly", hrbf.poly, ("F", 4), sizes)
-    check_shape("points", points, ("G", "M", 3))
+        points = points.unsqueeze(0) if isinstance(points, torch.Tensor) else points
+    if not _shapes_agree(points, hrbf):
+        _check_shapes(points, hrbf)  # raises, naming the argument
     fields, count = hrbf.centers.shape[:2]
-    if points.shape[0] not in (1, fields):
-        raise ValueCheckError(
-            f"`points` must have shape (F, M, 3) or (1, M, 3) with F={fields}, "
-            f"got {tuple(points.shape)}"
-        )
-    points = points.expand(fields, -1, -1)
+    if points.shape[0] != fields:
+        points = points.expand(fields, -1, -1)
     tiny = eps_for(points.dtype, "tiny")
-    m = points.shape[1]
     if _use_kernel(points, hrbf):  # fused, exact differences, no intermediates to chunk
-        value, grad = _kernels.hrbf_forward(points, *hrbf, tiny)
-        return (value[0], grad[0]) if single else (value, grad)
+        return _kernels.hrbf_forward(points, *hrbf, tiny, unbatched=single)
+    m = points.shape[1]
     kernel = _evaluate_chunk_direct if exact else _evaluate_chunk
     chunk = max(1, max_elements // max(1, fields * count * (3 if exact else 1)))
     if m <= chunk:

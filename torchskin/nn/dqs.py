@@ -100,13 +100,15 @@ class DualQuaternionSkinning(nn.Module):
         """The fused kernels' result over the layer's influence tables (inference, or with
         gradients for the transforms and rest vertices), or ``None`` where the functional path
         must run (weights that want gradients need every dense entry's)."""
-        if self.nonrigid != "blender" or self.bind_matrices is not None:
+        # The buffers from the module's dict at once (an attribute lookup of each goes through
+        # nn.Module.__getattr__, about 1 us of a one-pose call's 50-60).
+        buffers = self._buffers
+        rest = buffers["rest_vertices"]
+        if self.nonrigid != "blender" or buffers["bind_matrices"] is not None:
             return None
-        if _kernels.wants_grad(self.weights) or not _kernels.available(
-            self.rest_vertices, transforms
-        ):
+        if _kernels.wants_grad(buffers["weights"]) or not _kernels.available(rest, transforms):
             return None
-        joints, flat = kernel_transforms(self.rest_vertices, transforms)
+        joints, flat = kernel_transforms(rest, transforms)
         if self.num_joints is not None and joints != self.num_joints:
             return None  # dense weights with another J: the functional names the problem
         if joints <= self.max_joint_index:
@@ -115,11 +117,12 @@ class DualQuaternionSkinning(nn.Module):
             )
         if checks_enabled():
             check_finite("transforms", transforms)
-        tables = (self.rest_vertices, self.kernel_weights, self.kernel_indices)
-        if _kernels.wants_grad(self.rest_vertices, transforms):
-            posed = fused_with_gradients(*tables, flat, self.pivot, self.pivot_joints)
+        tables = (rest, buffers["kernel_weights"], buffers["kernel_indices"])
+        pivots = buffers["pivot_joints"]
+        if _kernels.wants_grad(rest, transforms):
+            posed = fused_with_gradients(*tables, flat, self.pivot, pivots)
         else:
-            posed = _kernels.dqs_forward(*tables, self.pivot_joints, flat, eps_for(flat.dtype))
+            posed = _kernels.dqs_forward(*tables, pivots, flat, eps_for(flat.dtype))
         return unflatten_posed(posed, flat, transforms)
 
     def forward(self, transforms: torch.Tensor) -> torch.Tensor:

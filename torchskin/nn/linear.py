@@ -125,38 +125,43 @@ class LinearBlendSkinning(nn.Module):
             return compact_skinning(self.compact_values, self.compact_columns, transforms)
         return linear_blend_skinning(self.rest_vertices, self.weights, transforms, self.indices)
 
-    def _fixed_path(self, transforms: torch.Tensor) -> bool:
+    def _fixed_path(self, transforms: torch.Tensor, rest: torch.Tensor | None = None) -> bool:
         """Fixed weights, the layer's own J (dense weights with another J go to the functional,
         which names the problem) and no float16/bfloat16 or autocast (the functional applies the
-        precision policy)."""
+        precision policy). ``rest``: the rest vertices, if the caller has them at hand."""
         same_joints = self.num_joints is None or (
             transforms.dim() >= 3 and transforms.shape[-3] == self.num_joints
         )
         return (
-            self.compact_values is not None
+            self._buffers["compact_values"] is not None
             and same_joints
-            and not _precision.needs_upcast(self.rest_vertices, transforms)
+            and not _precision.needs_upcast(
+                self.rest_vertices if rest is None else rest, transforms
+            )
         )
 
     def _kernel_forward(
         self, transforms: torch.Tensor, out: torch.Tensor | None = None
     ) -> torch.Tensor | None:
         """The fused kernel's result (into a contiguous ``out`` if given), or None."""
+        # The buffers from the module's dict at once: each attribute lookup of a buffer goes
+        # through nn.Module.__getattr__ (about 1 us; a one-pose SMPL call is about 60).
+        buffers = self._buffers
+        rest = buffers["rest_vertices"]
         extra = () if out is None else (out,)
-        if not self._fixed_path(transforms):
+        if not self._fixed_path(transforms, rest):
             return None
-        if not _kernels.available(self.rest_vertices, transforms, *extra):
+        if not _kernels.available(rest, transforms, *extra):
             return None
         # Fixed rest data was checked at construction: only the transforms are checked.
-        joints, flat = kernel_transforms(self.rest_vertices, transforms)
+        joints, flat = kernel_transforms(rest, transforms)
         if joints <= self.max_joint_index:
             raise WeightsError(
                 f"joint indices need at least {self.max_joint_index + 1} transforms, got J={joints}"
             )
         target = None if out is None else out.view(flat.shape[0], -1, 3)
-        posed = _kernels.lbs_forward(
-            self.rest_vertices, self.kernel_weights, self.kernel_indices, flat, out=target
-        )
+        weights, indices = buffers["kernel_weights"], buffers["kernel_indices"]
+        posed = _kernels.lbs_forward(rest, weights, indices, flat, out=target)
         return unflatten_posed(posed, flat, transforms)
 
     def _forward_into(self, transforms: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
