@@ -375,6 +375,12 @@ static void SFX(field_block)(const SFX(Field) *fd, const SFX(Bounds) *bd, int64_
         }
         const int32_t *lead = bd ? bd->lead : NULL;
         for (int64_t k = 0; k < fd->F; ++k) {
+            /* visit_bone's sphere test first, before the lanes' candidates are set up (most of
+             * a large rig's bones fail it) */
+            const REAL *P = fd->posed + (b * fd->F + k) * POSED_PARAMS;
+            REAL mx = centre[0] - P[12], my = centre[1] - P[13], mz = centre[2] - P[14];
+            REAL reach = spread + SQRT(P[15]);
+            if (mx * mx + my * my + mz * mz > reach * reach) continue;  /* NaN: not skipped */
             if (lead)  /* each lane's previous winner was visited above */
                 for (int l = 0; l < L; ++l) cand[l] = (l < n) & (lead[l] != (int32_t)k);
             else
