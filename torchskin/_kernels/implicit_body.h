@@ -149,6 +149,15 @@ typedef struct {
                                  * or -1 */
 } SFX(Bounds);
 
+/* Whether a block's bounding sphere (centre, spread) misses the bounding sphere of a bone's
+ * capsule (its posed row P: middle P[12..14], squared reach P[15]); NaN: it does not. */
+ALWAYS_INLINE int SFX(sphere_misses)(const REAL *P, const REAL *centre, REAL spread)
+{
+    REAL mx = centre[0] - P[12], my = centre[1] - P[13], mz = centre[2] - P[14];
+    REAL reach = spread + SQRT(P[15]);
+    return mx * mx + my * my + mz * mz > reach * reach;
+}
+
 /* One bone k at the lanes where cand_in: the capsule and window, then its HRBF (or grid) where it
  * can still win; merged into best, arg (the winning field) and the gradient b*. With bounds,
  * lanes whose bound cannot reach their best skip the bone, and the bounds are tightened.
@@ -165,9 +174,7 @@ ALWAYS_INLINE void SFX(visit_bone)(const SFX(Field) *fd, const SFX(Bounds) *bd, 
     const int64_t N = fd->N, nn = fd->n;
     const REAL *P = fd->posed + (b * fd->F + k) * POSED_PARAMS;
     const REAL *p = fd->params + k * FIELD_PARAMS;
-    REAL mx = centre[0] - P[12], my = centre[1] - P[13], mz = centre[2] - P[14];
-    REAL reach = spread + SQRT(P[15]);
-    if (mx * mx + my * my + mz * mz > reach * reach) return;  /* NaN: not skipped */
+    if (SFX(sphere_misses)(P, centre, spread)) return;
     /* the lanes whose bound can reach their best (ties included: the margin covers round-off) */
     REAL ub[L], lk = bd ? bd->lipschitz[k] : 0;
     int32_t cand[L];
@@ -377,10 +384,8 @@ static void SFX(field_block)(const SFX(Field) *fd, const SFX(Bounds) *bd, int64_
         for (int64_t k = 0; k < fd->F; ++k) {
             /* visit_bone's sphere test first, before the lanes' candidates are set up (most of
              * a large rig's bones fail it) */
-            const REAL *P = fd->posed + (b * fd->F + k) * POSED_PARAMS;
-            REAL mx = centre[0] - P[12], my = centre[1] - P[13], mz = centre[2] - P[14];
-            REAL reach = spread + SQRT(P[15]);
-            if (mx * mx + my * my + mz * mz > reach * reach) continue;  /* NaN: not skipped */
+            if (SFX(sphere_misses)(fd->posed + (b * fd->F + k) * POSED_PARAMS, centre, spread))
+                continue;
             if (lead)  /* each lane's previous winner was visited above */
                 for (int l = 0; l < L; ++l) cand[l] = (l < n) & (lead[l] != (int32_t)k);
             else
