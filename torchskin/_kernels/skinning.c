@@ -452,9 +452,6 @@ LBS_FORWARD_FEW(lbs_forward_few_f64, double, LBS_FEW_VERTEX(double))
             for (int64_t i = 0; i < (size); ++i) (out)[i] += (scratch)[th * (size) + i];          \
     } while (0)
 
-/* The start of a backward's vertex block [v0, v1) at the pose block b0 (nb poses): zero its
- * per-vertex gradients at the first pose block, and read grad_out (B, V, 3) into g[VB][3][PB]
- * (poses innermost), through register transposes where TILES can. */
 /* The start of a backward's vertex block [v0, v1) at pose block b0 (nb poses): zero the block's
  * per-vertex gradients at the first pose block and read grad_out (B, V, 3) into g[VB][3][PB]
  * (poses innermost), through register transposes where TILES can. */
