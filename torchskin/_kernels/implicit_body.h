@@ -24,8 +24,8 @@ typedef struct {
  * h += r (alpha_j r^2 + b), grad += (3 alpha_j r + b / r) d + 3 beta_j r (the polynomial part is
  * the caller's). HRBF_LANES, where defined, replaces the loop 16 points at a time (float with
  * AVX-512, implicit.c), and HRBF_PARTS (float with AVX2) evaluates only the 8-lane parts whose
- * bit is set in `parts` (bit p: lanes 8p .. 8p + 7), leaving the others 0; the others evaluate
- * every lane. */
+ * bit is set in `parts` (bit p: lanes 8p .. 8p + 7), leaving the others 0; the AVX-512 and the
+ * generic loops evaluate every lane. */
 static inline void SFX(hrbf_lanes)(const REAL *s, int64_t N, const REAL *qx, const REAL *qy,
                                    const REAL *qz, REAL tiny, REAL *h, REAL *hx, REAL *hy,
                                    REAL *hz, int parts, int lanes)
@@ -160,12 +160,13 @@ ALWAYS_INLINE int SFX(sphere_misses)(const REAL *P, const REAL *centre, REAL spr
 
 /* One bone k at the lanes where cand_in: the capsule and window, then its HRBF (or grid) where it
  * can still win; merged into best, arg (the winning field) and the gradient b*. With bounds,
- * lanes whose bound cannot reach their best skip the bone, and the bounds are tightened.
+ * lanes whose bound cannot reach their best skip the bone, and the bounds are tightened. The
+ * callers skip the bones whose capsule sphere misses the block's (sphere_misses) first.
  * Inlined into field_block's two call sites: as a call it cost 5-8% of the loop (21 calls per
  * block on the bench's tube). */
 ALWAYS_INLINE void SFX(visit_bone)(const SFX(Field) *fd, const SFX(Bounds) *bd, int64_t b,
                                    int64_t k, int n, const REAL *x, const REAL *y, const REAL *z,
-                                   const REAL *centre, REAL spread, const int32_t *cand_in,
+                                   const int32_t *cand_in,
                                    REAL *best, int32_t *arg, REAL *bx, REAL *by, REAL *bz,
                                    int8_t *nan_)
 {
@@ -174,7 +175,6 @@ ALWAYS_INLINE void SFX(visit_bone)(const SFX(Field) *fd, const SFX(Bounds) *bd, 
     const int64_t N = fd->N, nn = fd->n;
     const REAL *P = fd->posed + (b * fd->F + k) * POSED_PARAMS;
     const REAL *p = fd->params + k * FIELD_PARAMS;
-    if (SFX(sphere_misses)(P, centre, spread)) return;
     /* the lanes whose bound can reach their best (ties included: the margin covers round-off) */
     REAL ub[L], lk = bd ? bd->lipschitz[k] : 0;
     int32_t cand[L];
@@ -375,23 +375,24 @@ static void SFX(field_block)(const SFX(Field) *fd, const SFX(Bounds) *bd, int64_
                 leads[j] = k; ++count;
             }
             for (int j = 0; j < count; ++j) {
+                const REAL *P = fd->posed + (b * fd->F + leads[j]) * POSED_PARAMS;
+                if (SFX(sphere_misses)(P, centre, spread)) continue;
                 for (int l = 0; l < L; ++l) cand[l] = l < n && bd->lead[l] == leads[j];
-                SFX(visit_bone)(fd, bd, b, leads[j], n, x, y, z, centre, spread, cand, best,
-                                arg, bx, by, bz, nan_);
+                SFX(visit_bone)(fd, bd, b, leads[j], n, x, y, z, cand, best, arg, bx, by, bz,
+                                nan_);
             }
         }
         const int32_t *lead = bd ? bd->lead : NULL;
         for (int64_t k = 0; k < fd->F; ++k) {
-            /* visit_bone's sphere test first, before the lanes' candidates are set up (most of
-             * a large rig's bones fail it) */
+            /* the sphere test before the lanes' candidates are set up (most of a large rig's
+             * bones fail it) */
             if (SFX(sphere_misses)(fd->posed + (b * fd->F + k) * POSED_PARAMS, centre, spread))
                 continue;
             if (lead)  /* each lane's previous winner was visited above */
                 for (int l = 0; l < L; ++l) cand[l] = (l < n) & (lead[l] != (int32_t)k);
             else
                 for (int l = 0; l < L; ++l) cand[l] = l < n;
-            SFX(visit_bone)(fd, bd, b, k, n, x, y, z, centre, spread, cand, best, arg, bx, by,
-                            bz, nan_);
+            SFX(visit_bone)(fd, bd, b, k, n, x, y, z, cand, best, arg, bx, by, bz, nan_);
         }
     }
     for (int l = 0; l < n; ++l) {
